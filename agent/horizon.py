@@ -1,0 +1,359 @@
+"""The follower's receding-horizon formation planner, paper eq. (7), solved through a KKT factored once.
+
+Each replan the follower chooses its own polynomial x(t_c + τ), τ ∈ [0, t_h], to
+
+    minimise  ∫_0^{t_h} [ eᵀe + Σ_{j=1}^{k} κ_j e⁽ʲ⁾ᵀ e⁽ʲ⁾ ] dτ,   e(τ) = x_d(t_c + τ) − x(t_c + τ)     (7)
+    subject to  x⁽ʳ⁾(t_c) = given,  r = 0 … initial_order
+
+with the desired state x_d(t) = Σ_j c_ij (x_j(t) − s_ij) (eq. 5 with its sign fixed, DESIGN.md) taken
+from each neighbour's last plan (a plan holds its end value beyond its span).
+
+Formulation (why it is cheap):
+
+- Decision variables: one polynomial segment of degree n per axis, in scaled time s = τ / t_h ∈ [0, 1]
+  for conditioning. A single segment suffices: the closed loop asks for a smooth decay with a ~1 s
+  time constant over a 1.5 s horizon, which a degree-7 polynomial represents well, and only the first
+  50 ms of each plan is ever flown before the next replan. The four axes are decoupled and share
+  the Hessian.
+- The integral is evaluated by Gauss–Legendre quadrature at ``quadrature_nodes`` fixed nodes: exact
+  for the Hessian (degree 2n), and accurate for the linear term even though the neighbours' plans
+  have knots inside the horizon (their integrand is only piecewise polynomial).
+- With cost aᵀHa − 2bᵀa and constraints Aa = d, the KKT system [[H, Aᵀ], [A, 0]] [a; λ] = [b; d]
+  depends only on (t_h, n, κ, r). It is inverted once in ``__init__`` and the linear term is itself a
+  fixed matrix times the samples of x_d, so ``a = P · X_d + G · d``: each replan is sampling the
+  neighbours' plans and two small matrix products. The inverse is folded with the conversion from
+  scaled to seconds coefficients, so ``P`` yields the plan's coefficients directly.
+
+Yaw: each neighbour's yaw term ψ_j − s_ij,ψ is unwrapped, by a single multiple of 2π over the whole
+horizon (so it stays continuous), to within π of the follower's own current yaw before averaging —
+averaging then works across ±π and the plan turns the short way. Plans' yaw is not wrapped.
+
+Default weights κ: the infinite-horizon optimum of (7) obeys the Euler–Lagrange equation
+Σ_j (−1)ʲ κ_j e⁽²ʲ⁾ = 0, whose characteristic polynomial is q(λ) q(−λ) for the closed-loop polynomial
+q. Choosing q(λ) = (λ + a)⁴ — four real poles, hence a monotone decay with no overshoot — gives
+κ = (4/a², 6/a⁴, 4/a⁶, 1/a⁸) (:func:`kappa_for_pole`). Ideally a 1 m error then falls to 1/e in
+4.35/a s with a peak acceleration of 0.131 a² m/s². The 1.5 s horizon and the polynomial basis slow
+the closed loop (replanning every 50 ms, perfect tracking): measured for a = 5 /s, t_h = 1.5 s, the
+error reaches 1/e at 1.08 s, 0.001 % after 4 s, with no overshoot and a peak acceleration of
+2.0 m/s² — well within a 0.5 kg Hummingbird's reach. a = 4 gives 1.29 s; a shorter t_h = 1.0 s is
+faster at a = 5 but leaves a larger residual at 4 s for smaller a. tests/test_horizon.py measures it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from math import factorial
+
+import numpy as np
+
+from wire.poly import PiecewisePolynomial
+
+__all__ = ["HorizonConfig", "RecedingHorizonPlanner", "bench_horizon", "kappa_for_pole", "AXES"]
+
+AXES = 4
+
+
+def kappa_for_pole(a: float, k: int = 4) -> tuple[float, ...]:
+    """κ_1..κ_k placing all k closed-loop poles of the infinite-horizon optimum of (7) at −a (1/s).
+
+    From (1 − λ²/a²)^k = Σ_j (−1)ʲ κ_j λ^{2j}: κ_j = C(k, j) / a^{2j}.
+    """
+    from math import comb
+
+    return tuple(comb(k, j) / a ** (2 * j) for j in range(1, k + 1))
+
+
+@dataclass(frozen=True)
+class HorizonConfig:
+    """Receding-horizon planner settings (eq. 7).
+
+    Attributes:
+        horizon_s: t_h, the planning horizon (s).
+        degree: n, the degree of the follower's polynomial per axis.
+        kappa: κ_1..κ_k, weights on the error's derivatives 1..k (s^{2j}); default poles at −5 /s.
+        initial_order: r, the plan matches the given derivatives 0..r at t_c (3: up to jerk).
+        quadrature_nodes: Gauss–Legendre nodes over the horizon.
+    """
+
+    horizon_s: float = 1.5
+    degree: int = 7
+    kappa: tuple[float, ...] = kappa_for_pole(5.0)
+    initial_order: int = 3
+    quadrature_nodes: int = 32
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.horizon_s) and self.horizon_s > 0.0):
+            raise ValueError(f"horizon_s must be positive, got {self.horizon_s}")
+        if not 0 <= self.initial_order < self.degree:
+            raise ValueError(f"need 0 <= initial_order < degree, got {self.initial_order}, {self.degree}")
+        if not all(np.isfinite(k) and k >= 0.0 for k in self.kappa):
+            raise ValueError(f"kappa must be nonnegative, got {self.kappa}")
+        if len(self.kappa) > self.degree:
+            raise ValueError("more kappa weights than the polynomial has derivatives")
+        if self.quadrature_nodes < self.degree + 1:
+            raise ValueError(f"quadrature_nodes must be >= degree + 1 = {self.degree + 1}")
+
+
+def _derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index and factor tables with d^r/dτ^r τ^p = fall[r, p] · τ^idx[r, p] (fall = 0 where p < r)."""
+    p = np.arange(n1)
+    idx = np.zeros((up_to + 1, n1), dtype=np.intp)
+    fall = np.zeros((up_to + 1, n1))
+    for r in range(up_to + 1):
+        ok = p >= r
+        idx[r, ok] = p[ok] - r
+        fall[r, ok] = [factorial(i) // factorial(i - r) for i in p[ok]]
+    return idx, fall
+
+
+class RecedingHorizonPlanner:
+    """Solves eq. (7) for one follower; the KKT matrix is built and inverted once here.
+
+    Attributes:
+        config: the settings.
+        last_solve_s: wall time of the last :meth:`update` (s) — a measurement only, never an input.
+    """
+
+    def __init__(self, config: HorizonConfig | None = None) -> None:
+        cfg = config or HorizonConfig()
+        self.config = cfg
+        n1 = cfg.degree + 1
+        th = float(cfg.horizon_s)
+        self._k = len(cfg.kappa)
+        self._r = cfg.initial_order
+        self._th = th
+        x, w = np.polynomial.legendre.leggauss(cfg.quadrature_nodes)
+        s = 0.5 * (x + 1.0)
+        self._nodes_s = th * s  # τ of the nodes (s)
+        wq = 0.5 * w * th  # quadrature weights for dτ
+        weights = (1.0,) + tuple(float(k) for k in cfg.kappa)
+        p = np.arange(n1)
+        # Φ_j[q, p] = d^j/dτ^j s^p at node q = p!/(p−j)! s^(p−j) / t_h^j  (scaled-time basis).
+        phis = []
+        for j in range(self._k + 1):
+            fall = np.array([factorial(i) // factorial(i - j) if i >= j else 0 for i in p], dtype=float)
+            expo = np.clip(p - j, 0, None)
+            phis.append(fall * s[:, None] ** expo / th**j)
+        hess = sum(wj * (ph.T * wq) @ ph for wj, ph in zip(weights, phis, strict=True))
+        amat = np.zeros((self._r + 1, n1))
+        for r in range(self._r + 1):
+            amat[r, r] = factorial(r) / th**r
+        kkt = np.block([[hess, amat.T], [amat, np.zeros((self._r + 1, self._r + 1))]])
+        kinv = np.linalg.inv(kkt)
+        g11, g12 = kinv[:n1, :n1], kinv[:n1, n1:]
+        # Linear term b = lin @ X with X's rows ordered (node q, derivative j), as the sampler gives them.
+        lin = np.stack([wj * (ph.T * wq) for wj, ph in zip(weights, phis, strict=True)], axis=2)
+        lin = lin.reshape(n1, -1)  # (n1, Q·(k+1))
+        to_seconds = (1.0 / th**p)[:, None]  # c_p s^p = (c_p / t_h^p) τ^p
+        self._p_mat = to_seconds * (g11 @ lin)
+        self._g_mat = to_seconds * g12
+        # Kept for solve_with_piqp: the same problem in scaled coefficients.
+        self._hess, self._amat, self._lin = hess, amat, lin
+        self._kkt_cond = float(np.linalg.cond(kkt))
+        self._offsets = np.concatenate([[0.0], self._nodes_s])
+        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.last_solve_s = 0.0
+
+    # -- desired state ---------------------------------------------------------------------------------
+
+    def _basis(self, n1: int) -> tuple[np.ndarray, np.ndarray]:
+        basis = self._bases.get(n1)
+        if basis is None:
+            basis = self._bases[n1] = _derivative_basis(n1, self._k)
+        return basis
+
+    def _desired_samples(self, t_ns: int, offsets_s: np.ndarray, plans, weights, shape_to, own_yaw):
+        """x_d and its derivatives 0..k at t_ns + offsets (ascending): (P, k+1, 4), eq. (5), sign fixed.
+
+        Only the segment lookup loops over neighbours; evaluation and averaging are one batch.
+        """
+        used = [(j, float(c)) for j, c in weights.items() if c > 0.0 and j in plans]
+        if not used:
+            raise ValueError("no neighbour with a positive weight and a plan: nothing to plan against")
+        n_p = offsets_s.size
+        n_j = len(used)
+        taus = np.empty((n_j, n_p))
+        segs = np.empty((n_j, n_p), dtype=np.intp)
+        outside = None
+        coeffs = []
+        base = 0
+        n1 = max(plans[j].coeffs.shape[2] for j, _ in used)
+        for row, (j, _) in enumerate(used):
+            plan = plans[j]
+            if plan.n_axes != AXES:
+                raise ValueError(f"neighbour {j}'s plan has {plan.n_axes} axes, expected {AXES}")
+            knots = plan.knots_s
+            end = knots[-1]
+            t_rel = (int(t_ns) - plan.t0_ns) * 1e-9 + offsets_s
+            if t_rel[0] < 0.0 or t_rel[-1] > end:  # a plan holds its end values outside its span
+                t_rel_raw = t_rel
+                t_rel = np.minimum(np.maximum(t_rel, 0.0), end)
+                if outside is None:
+                    outside = np.zeros((n_j, n_p), dtype=bool)
+                outside[row] = (t_rel_raw < 0.0) | (t_rel_raw > end)
+            m = plan.n_segments
+            if m == 1:
+                taus[row] = t_rel
+                segs[row] = base
+            else:
+                k = np.minimum(np.searchsorted(knots, t_rel, side="right") - 1, m - 1)
+                taus[row] = t_rel - knots[k]
+                segs[row] = k + base
+            c = plan.coeffs
+            coeffs.append(c if c.shape[2] == n1 else np.pad(c, ((0, 0), (0, 0), (0, n1 - c.shape[2]))))
+            base += m
+        idx, fall = self._basis(n1)
+        pw = np.vander(taus.reshape(-1), n1, increasing=True)
+        basis = pw[:, idx] * fall  # (J·P, k+1, n+1): every derivative of every power of τ
+        gathered = np.concatenate(coeffs)[segs.reshape(-1)]  # (J·P, 4, n+1)
+        vals = np.matmul(basis, gathered.transpose(0, 2, 1)).reshape(n_j, n_p, self._k + 1, AXES)
+        if outside is not None:
+            vals[:, :, 1:, :][outside] = 0.0
+        # Renormalise in case the given weights do not sum to 1 over the neighbours with plans.
+        w = np.array([c for _, c in used])
+        w /= w.sum()
+        shapes = np.array([np.asarray(shape_to[j], dtype=float).reshape(AXES) for j, _ in used])
+        # One 2π shift per neighbour, chosen at the first sample, keeps its yaw term continuous.
+        turns = np.round((vals[:, 0, 0, 3] - shapes[:, 3] - own_yaw) / (2.0 * np.pi))
+        shapes[:, 3] += 2.0 * np.pi * turns
+        acc = np.tensordot(w, vals, axes=1)  # (P, k+1, 4)
+        acc[:, 0, :] -= w @ shapes
+        return acc
+
+    def desired(
+        self,
+        t_ns: int,
+        plans: Mapping[int, PiecewisePolynomial],
+        weights: Mapping[int, float],
+        shape_to: Mapping[int, np.ndarray],
+        own_yaw: float,
+    ) -> np.ndarray:
+        """x_i,d(t) = Σ_j c_ij (x_j(t) − s_ij) (eq. 5, sign fixed), shape (4,), yaw near ``own_yaw``.
+
+        Only neighbours with a positive weight and a plan count; their weights are rescaled to sum 1.
+        """
+        x = self._desired_samples(t_ns, np.zeros(1), plans, weights, shape_to, float(own_yaw))
+        return x[0, 0].copy()
+
+    # -- the QP ----------------------------------------------------------------------------------------
+
+    def _initial(self, initial: np.ndarray) -> np.ndarray:
+        d = np.asarray(initial, dtype=float)
+        if d.ndim != 2 or d.shape[1] != AXES or d.shape[0] < self._r + 1:
+            raise ValueError(
+                f"initial must be ({self._r + 1}, {AXES}) derivatives 0..{self._r}, got {d.shape}"
+            )
+        if not np.all(np.isfinite(d[: self._r + 1])):
+            raise ValueError("initial derivatives must be finite")
+        return d[: self._r + 1]
+
+    def _samples(self, t_c_ns, initial, plans, weights, shape_to) -> np.ndarray:
+        x = self._desired_samples(t_c_ns, self._offsets, plans, weights, shape_to, float(initial[0, 3]))
+        return x[1:].reshape(-1, AXES)  # drop the τ = 0 reference sample; rows ordered (node q, derivative j)
+
+    def update(
+        self,
+        t_c_ns: int,
+        initial: np.ndarray,
+        plans: Mapping[int, PiecewisePolynomial],
+        weights: Mapping[int, float],
+        shape_to: Mapping[int, np.ndarray],
+    ) -> PiecewisePolynomial:
+        """Solve eq. (7) at t_c; returns a 1-segment plan of duration t_h starting at ``t_c_ns``.
+
+        Args:
+            t_c_ns: the current fleet time t_c (ns).
+            initial: (r+1, 4) derivatives 0..r of [x, y, z, ψ] at t_c (SI units, rad); extra rows ignored.
+            plans: each neighbour's last plan.
+            weights: the confidence row ``{j: c_ij}`` (neighbours with weight 0 or no plan are skipped).
+            shape_to: ``{j: s_ij}``, the shape vector from this robot i to neighbour j.
+        """
+        t0 = time.perf_counter()
+        d = self._initial(initial)
+        xd = self._samples(t_c_ns, d, plans, weights, shape_to)
+        coeffs = self._p_mat @ xd + self._g_mat @ d  # (n+1, 4), seconds
+        plan = PiecewisePolynomial(int(t_c_ns), np.array([self._th]), coeffs.T[None, :, :])
+        self.last_solve_s = time.perf_counter() - t0
+        return plan
+
+    def solve_with_piqp(
+        self,
+        t_c_ns: int,
+        initial: np.ndarray,
+        plans: Mapping[int, PiecewisePolynomial],
+        weights: Mapping[int, float],
+        shape_to: Mapping[int, np.ndarray],
+    ) -> PiecewisePolynomial:
+        """The same problem as :meth:`update`, solved by PIQP's dense interior-point solver (for checking).
+
+        PIQP minimises ½ aᵀPa + cᵀa s.t. Aa = b; here P = 2H, c = −2·(linear term), per axis.
+        """
+        import piqp
+
+        d = self._initial(initial)
+        xd = self._samples(t_c_ns, d, plans, weights, shape_to)
+        lin = self._lin @ xd  # (n+1, 4) in scaled coefficients
+        n1 = self._hess.shape[0]
+        out = np.zeros((n1, AXES))
+        for ax in range(AXES):
+            solver = piqp.DenseSolver()
+            solver.settings.eps_abs = 1e-11
+            solver.settings.eps_rel = 1e-12
+            solver.setup(
+                np.asfortranarray(2.0 * self._hess),
+                -2.0 * lin[:, ax],
+                np.asfortranarray(self._amat),
+                d[:, ax].copy(),  # the rows of A carry r!/t_h^r, so b is the derivatives themselves
+            )
+            status = solver.solve()
+            if status != piqp.PIQP_SOLVED:
+                raise RuntimeError(f"piqp failed on axis {ax}: {status}")
+            out[:, ax] = solver.result.x
+        coeffs = out / (self._th ** np.arange(n1))[:, None]
+        return PiecewisePolynomial(int(t_c_ns), np.array([self._th]), coeffs.T[None, :, :])
+
+    @property
+    def kkt_condition_number(self) -> float:
+        """2-norm condition number of the KKT matrix factored in ``__init__``."""
+        return self._kkt_cond
+
+
+def _bench_plans(rng: np.random.Generator, n_plans: int, t0_ns: int) -> dict[int, PiecewisePolynomial]:
+    plans = {}
+    for j in range(2, 2 + n_plans):
+        coeffs = rng.normal(scale=0.3, size=(4, AXES, 8)) / np.arange(1, 9) ** 2
+        plans[j] = PiecewisePolynomial(t0_ns, np.array([0.7, 0.9, 1.1, 2.0]), coeffs)
+    return plans
+
+
+def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int = 0) -> dict[str, float]:
+    """Time :meth:`RecedingHorizonPlanner.update` against 3 neighbours (4-segment degree-7 plans).
+
+    Returns ``{"p50_us", "p99_us", "mean_us", "max_us", "n"}``; plans are rebuilt every 20 calls, as a
+    follower receiving fresh plans would see (this includes the per-plan table build).
+    """
+    rng = np.random.default_rng(seed)
+    planner = RecedingHorizonPlanner(config)
+    shape_to = {j: rng.normal(size=4) for j in (2, 3, 4)}
+    weights = {2: 0.5, 3: 0.25, 4: 0.25}
+    initial = np.zeros((planner.config.initial_order + 1, AXES))
+    plans = _bench_plans(rng, 3, 0)
+    for _ in range(20):  # warm up
+        planner.update(0, initial, plans, weights, shape_to)
+    times = np.empty(n)
+    for i in range(n):
+        t_c = (i % 20) * 50_000_000
+        if i % 20 == 0:
+            plans = _bench_plans(rng, 3, 0)
+        t0 = time.perf_counter_ns()
+        planner.update(t_c, initial, plans, weights, shape_to)
+        times[i] = (time.perf_counter_ns() - t0) * 1e-3
+    return {
+        "p50_us": float(np.percentile(times, 50)),
+        "p99_us": float(np.percentile(times, 99)),
+        "mean_us": float(times.mean()),
+        "max_us": float(times.max()),
+        "n": float(n),
+    }

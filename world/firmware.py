@@ -1,0 +1,334 @@
+"""The vehicles' onboard processors at 1 kHz, vectorised over the fleet (paper Sect. 2, eq. 2).
+
+Per vehicle, the firmware holds the last command it received (attitude mode: collective thrust f,
+q_d, Ω_d; or rotor mode: the four rotor thrusts) and, every tick, computes
+
+    M = J(−k_R e_R − k_Ω e_Ω) + Ω × JΩ                                        (eq. 2)
+    e_R = (R_dᵀR − RᵀR_d)^∨ / (2√(1 + tr(R_dᵀR))),   e_Ω = Ω − RᵀR_d Ω_d
+
+maps [f, M] to rotor thrusts through the inverse of the paper's mixing matrix, saturates them to
+[0, f_max] and passes them through the first-order motor lag (time constant τ, exact discretisation
+exp(−dt/τ)). The lagged thrusts are what the rotors actually produce (``data.ctrl``).
+
+Saturation priority (attitude first): roll and pitch moments are kept by shifting the collective
+thrust (down when a rotor would exceed f_max, up when one would go negative); only when the
+roll/pitch demand alone spans more than [0, f_max] are those moments scaled down. The yaw moment,
+which has little authority (c ≈ 2.5 cm), gets whatever headroom is left and is clipped to it.
+A commanded collective below ``FirmwareConfig.idle_thrust_n`` stops the motors (a thrust cut).
+
+Command-timeout failsafe: a vehicle whose last command is older than ``cmd_timeout_s`` levels
+(R_d = yaw-only rotation at its current yaw), descends at ``descent_rate_mps`` with a proportional
+loop on v_z, and stops its motors once on the ground; a fresh command ends the failsafe. Before any
+command has ever arrived the motors are off.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from wire.vehicle import GRAVITY_MPS2, VehicleParams, mixer_matrix
+
+__all__ = [
+    "FirmwareGains",
+    "FirmwareConfig",
+    "Firmware",
+    "MODE_NONE",
+    "MODE_ATTITUDE",
+    "MODE_ROTOR",
+    "quat_to_rotmat",
+    "attitude_errors",
+]
+
+MODE_NONE = 0
+MODE_ATTITUDE = 1
+MODE_ROTOR = 2
+
+
+@dataclass(frozen=True)
+class FirmwareGains:
+    """Attitude gains of eq. (2), scaled by inertia: M = J(−k_R e_R − k_Ω e_Ω) + Ω × JΩ.
+
+    ``k_R`` is in rad/s² per unit of e_R, ``k_Omega`` in 1/s (the absolute gains in N·m/rad and
+    N·m·s/rad are J·k_R and J·k_Omega). Near R_d, e_R ≈ θ/2 (θ the rotation vector of R_dᵀR), so a
+    roll/pitch axis behaves as θ̈ = −(k_R/2)θ − k_Ω θ̇ driving a 50 ms motor lag. The defaults place
+    it at ω_n = 15 rad/s, ζ = 1.05 (k_R = 2·15², k_Ω = 2·1.05·15): a 0.3 rad step settles to 2 % in
+    ≈ 0.44 s with < 1 % overshoot. Yaw is slower (ω_n = 6 rad/s, ζ = 1) to respect its small authority.
+    """
+
+    k_R: tuple[float, float, float] = (450.0, 450.0, 72.0)
+    k_Omega: tuple[float, float, float] = (31.5, 31.5, 12.0)
+
+    def absolute(self, inertia_kgm2: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(k_R in N·m/rad, k_Ω in N·m·s/rad) for a vehicle of diagonal inertia ``inertia_kgm2``."""
+        j = np.asarray(inertia_kgm2, dtype=float)
+        return j * np.asarray(self.k_R, dtype=float), j * np.asarray(self.k_Omega, dtype=float)
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """Failsafe and housekeeping options of the firmware.
+
+    cmd_timeout_s: a command older than this (fleet time) starts the failsafe.
+    descent_rate_mps: failsafe descent speed (positive down).
+    descent_gain_per_s: proportional gain of the failsafe's v_z loop (thrust = m(g + k(v_zd − v_z))).
+    idle_thrust_n: commanded collective thrust below which the motors are stopped.
+    nominal_dt_s: tick period used for the motor lag when a tick's period cannot be measured.
+    """
+
+    cmd_timeout_s: float = 0.25
+    descent_rate_mps: float = 0.5
+    descent_gain_per_s: float = 3.0
+    idle_thrust_n: float = 1e-3
+    nominal_dt_s: float = 0.001
+
+
+def _quat_outer_to_rotmat() -> np.ndarray:
+    # R is a quadratic form in q = [w, x, y, z]: vec(R) = vec(q qᵀ) C (homogeneous, for |q| = 1).
+    C = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    for (a, b), s in {(w, w): 1, (x, x): 1, (y, y): -1, (z, z): -1}.items():
+        C[a, b, 0, 0] += s
+    for (a, b), s in {(w, w): 1, (x, x): -1, (y, y): 1, (z, z): -1}.items():
+        C[a, b, 1, 1] += s
+    for (a, b), s in {(w, w): 1, (x, x): -1, (y, y): -1, (z, z): 1}.items():
+        C[a, b, 2, 2] += s
+    for i, j, (a, b), (c, d) in [
+        (0, 1, (x, y), (w, z)), (1, 0, (x, y), (z, w)),
+        (0, 2, (x, z), (y, w)), (2, 0, (x, z), (w, y)),
+        (1, 2, (y, z), (w, x)), (2, 1, (y, z), (x, w)),
+    ]:
+        # R_ij = 2(ab ± cd): split symmetrically over (a, b), (b, a) and signed (c, d), (d, c).
+        sign = 1.0 if (i, j) in ((1, 0), (0, 2), (2, 1)) else -1.0
+        C[a, b, i, j] += 1.0
+        C[b, a, i, j] += 1.0
+        C[c, d, i, j] += sign
+        C[d, c, i, j] += sign
+    return C.reshape(16, 9)
+
+
+_QUAT_TO_ROT = _quat_outer_to_rotmat()
+
+
+def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from quaternions (..., 4) [w, x, y, z] (normalised here)."""
+    q = np.asarray(q, dtype=float)
+    lead = q.shape[:-1]
+    q2 = q.reshape(-1, 4)
+    outer = (q2[:, :, None] * q2[:, None, :]).reshape(-1, 16)
+    r = (outer @ _QUAT_TO_ROT) / np.einsum("ni,ni->n", q2, q2)[:, None]
+    return r.reshape(lead + (3, 3))
+
+
+def _yaw_rotmat(psi: np.ndarray) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    r = np.zeros(np.shape(psi) + (3, 3))
+    r[..., 0, 0] = c
+    r[..., 0, 1] = -s
+    r[..., 1, 0] = s
+    r[..., 1, 1] = c
+    r[..., 2, 2] = 1.0
+    return r
+
+
+def attitude_errors(
+    R: np.ndarray, R_d: np.ndarray, Omega: np.ndarray, Omega_d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(e_R, e_Ω) of eq. (2), batched over the leading axis: R, R_d (N,3,3); Ω, Ω_d (N,3)."""
+    E = np.matmul(np.swapaxes(R_d, 1, 2), R)  # R_dᵀR
+    Ef = E.reshape(-1, 9)
+    vee = Ef[:, _VEE_POS] - Ef[:, _VEE_NEG]  # (E − Eᵀ)^∨
+    tr = Ef[:, 0] + Ef[:, 4] + Ef[:, 8]
+    # 1 + tr vanishes only at an exact inversion; clamp so the error stays finite there.
+    e_R = vee / (2.0 * np.sqrt(np.maximum(1.0 + tr, 1e-9)))[:, None]
+    e_Omega = Omega - np.matmul(Omega_d[:, None, :], E)[:, 0, :]  # Ω − (R_dᵀR)ᵀΩ_d
+    return e_R, e_Omega
+
+
+# Flat indices of (S)_21, (S)_02, (S)_10 and their transposes, for S^∨ with S = E − Eᵀ.
+_VEE_POS = np.array([7, 2, 3])
+_VEE_NEG = np.array([5, 6, 1])
+_CYC1 = np.array([1, 2, 0])
+_min_reduce = np.minimum.reduce
+_max_reduce = np.maximum.reduce
+_any = np.logical_or.reduce
+_CYC2 = np.array([2, 0, 1])
+
+
+class Firmware:
+    """Attitude loop, mixing, saturation, motor lag and failsafe of N vehicles, vectorised.
+
+    ``params`` are the vehicles' own parameters as the firmware knows them (inertia for eq. 2,
+    arm length and yaw coefficient for mixing, f_max, τ, mass for the failsafe's hover thrust).
+    """
+
+    def __init__(
+        self,
+        params: Sequence[VehicleParams],
+        gains: FirmwareGains | None = None,
+        config: FirmwareConfig | None = None,
+        cmd_timeout_s: float | None = None,
+    ) -> None:
+        if len(params) == 0:
+            raise ValueError("need at least one vehicle")
+        self.gains = gains if gains is not None else FirmwareGains()
+        cfg = config if config is not None else FirmwareConfig()
+        if cmd_timeout_s is not None:
+            cfg = FirmwareConfig(**{**cfg.__dict__, "cmd_timeout_s": float(cmd_timeout_s)})
+        self.config = cfg
+        n = len(params)
+        self.n = n
+        self.mass_kg = np.array([p.mass_kg for p in params], dtype=float)
+        self.J = np.array([p.inertia_kgm2 for p in params], dtype=float)  # diagonal, (N, 3)
+        self.f_max = np.array([p.thrust_max_n for p in params], dtype=float)
+        self.tau_s = np.array([p.motor_tau_s for p in params], dtype=float)
+        kr, kw = zip(*(self.gains.absolute(p.inertia_kgm2) for p in params), strict=True)
+        self.k_R = np.array(kr)  # N·m/rad, (N, 3)
+        self.k_Omega = np.array(kw)  # N·m·s/rad, (N, 3)
+        A = np.stack([mixer_matrix(p.arm_m, p.yaw_coeff_m) for p in params])
+        self.A_inv = np.linalg.inv(A)  # (N, 4, 4): rotor thrusts from [f, M1, M2, M3]
+        # Commands.
+        self.mode = np.full(n, MODE_NONE, dtype=np.int8)
+        self.cmd_t_ns = np.zeros(n, dtype=np.int64)
+        self.cmd_thrust_n = np.zeros(n)
+        self.cmd_R_d = np.tile(np.eye(3), (n, 1, 1))
+        self.cmd_Omega_d = np.zeros((n, 3))
+        self.cmd_rotor_n = np.zeros((n, 4))
+        self.killed = np.zeros(n, dtype=bool)
+        # Internal state.
+        self.thrust_n = np.zeros((n, 4))  # actual (lagged) rotor thrusts
+        self.rotor_setpoint_n = np.zeros((n, 4))  # saturated motor setpoints before the lag
+        self.failsafe_active = np.zeros(n, dtype=bool)
+        self.failsafe_landed = np.zeros(n, dtype=bool)
+        self._last_t_ns: int | None = None
+        # Constants of the hot path.
+        self._A_rp = np.ascontiguousarray(self.A_inv[:, :, 1:3])
+        self._A_f = np.ascontiguousarray(self.A_inv[:, :, 0])
+        self._col = np.ascontiguousarray(self.A_inv[:, :, 3])
+        self._inv_col = 1.0 / self._col
+        self._f_max4 = self.f_max[:, None]
+        self._f_neg = np.where(self._col < 0.0, self._f_max4, 0.0)
+        self._yaw_span = self._f_max4 * np.abs(self._inv_col)
+        self._timeout_ns = int(round(cfg.cmd_timeout_s * 1e9))
+        self._nominal_dt_ns = int(round(cfg.nominal_dt_s * 1e9))
+        self._nominal_decay = np.exp(-cfg.nominal_dt_s / self.tau_s)[:, None]
+
+    # ------------------------------------------------------------------ commands
+    @property
+    def hover_thrust_n(self) -> np.ndarray:
+        """Collective thrust m·g holding each vehicle in hover (N), shape (N,)."""
+        return self.mass_kg * GRAVITY_MPS2
+
+    def set_attitude_command(self, idx: int, thrust_n: float, q_d, w_d, t_ns: int) -> None:
+        """Attitude-mode command for vehicle ``idx`` (0-based) arrived at fleet time ``t_ns``."""
+        q = np.asarray(q_d, dtype=float).reshape(4)
+        w = np.asarray(w_d, dtype=float).reshape(3)
+        f = float(thrust_n)
+        nq = float(np.linalg.norm(q))
+        if not (np.isfinite(f) and np.all(np.isfinite(q)) and np.all(np.isfinite(w)) and nq > 1e-9):
+            raise ValueError("attitude command must be finite with a nonzero quaternion")
+        self.cmd_thrust_n[idx] = f
+        self.cmd_R_d[idx] = quat_to_rotmat(q / nq)
+        self.cmd_Omega_d[idx] = w
+        self.mode[idx] = MODE_ATTITUDE
+        self.cmd_t_ns[idx] = int(t_ns)
+
+    def set_rotor_command(self, idx: int, f4, t_ns: int) -> None:
+        """Rotor-mode command (four rotor thrusts, N) for vehicle ``idx`` arrived at ``t_ns``."""
+        f = np.asarray(f4, dtype=float).reshape(4)
+        if not np.all(np.isfinite(f)):
+            raise ValueError("rotor command must be finite")
+        self.cmd_rotor_n[idx] = f
+        self.mode[idx] = MODE_ROTOR
+        self.cmd_t_ns[idx] = int(t_ns)
+
+    def kill(self, idx: int) -> None:
+        """Stop vehicle ``idx``'s motors for good (failure injection); the rotors spin down with τ."""
+        self.killed[idx] = True
+
+    # ------------------------------------------------------------------ the loop
+    def mix(self, f: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Saturated rotor thrusts (N, 4) for collective f (N,) and moments M (N, 3), attitude first."""
+        f_max = self._f_max4
+        # Roll/pitch part of the allocation (columns 1, 2 of A⁻¹), zero-mean over the rotors.
+        delta = np.matmul(self._A_rp, M[:, :2, None])[:, :, 0]
+        d_lo, d_hi = _min_reduce(delta, axis=1), _max_reduce(delta, axis=1)
+        spread = d_hi - d_lo
+        if np.any(spread > self.f_max):
+            scale = np.minimum(1.0, self.f_max / np.maximum(spread, 1e-12))
+            delta *= scale[:, None]
+            d_lo *= scale
+            d_hi *= scale
+        collective = self._A_f * f[:, None]
+        collective = np.minimum(np.maximum(collective, -d_lo[:, None]), (self.f_max - d_hi)[:, None])
+        u = collective + delta
+        # Yaw gets the headroom left: col·M3 ∈ [−u, f_max − u] for every rotor, i.e.
+        # M3 ∈ [lo, lo + f_max/|col|] with lo = (f_max·[col < 0] − u)/col.
+        lo = (self._f_neg - u) * self._inv_col
+        m3_lo = _max_reduce(lo, axis=1)
+        m3_hi = _min_reduce(lo + self._yaw_span, axis=1)
+        m3 = np.minimum(np.maximum(M[:, 2], m3_lo), m3_hi)
+        u += self._col * m3[:, None]
+        return np.minimum(np.maximum(u, 0.0), f_max)
+
+    def update(
+        self, t_ns: int, R: np.ndarray, Omega: np.ndarray, v: np.ndarray, on_ground: np.ndarray
+    ) -> np.ndarray:
+        """One firmware tick at fleet time ``t_ns``; returns the actual rotor thrusts (N, 4) in N.
+
+        Args:
+            R: (N, 3, 3) body-to-world rotations; Omega: (N, 3) body rates (rad/s);
+            v: (N, 3) world velocity (m/s); on_ground: (N,) bool, vehicle touching the ground.
+        """
+        cfg = self.config
+        t_ns = int(t_ns)
+        dt_ns = self._nominal_dt_ns if self._last_t_ns is None else t_ns - self._last_t_ns
+        self._last_t_ns = t_ns
+
+        has_cmd = self.mode != MODE_NONE
+        stale = has_cmd & ((t_ns - self.cmd_t_ns) > self._timeout_ns)
+        any_stale = bool(_any(stale))
+        att = self.mode == MODE_ATTITUDE
+        f_cmd, R_d, Omega_d = self.cmd_thrust_n, self.cmd_R_d, self.cmd_Omega_d
+        if any_stale:
+            # Failsafe setpoint: level at the current yaw, descend at a gentle rate.
+            self.failsafe_landed &= stale  # a fresh command ends the failsafe
+            self.failsafe_landed |= stale & np.asarray(on_ground, dtype=bool)
+            psi = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+            tilt_cos = np.maximum(R[:, 2, 2], 0.5)
+            f_fs = self.mass_kg * (GRAVITY_MPS2 + cfg.descent_gain_per_s * (-cfg.descent_rate_mps - v[:, 2]))
+            f_fs = np.maximum(f_fs, 0.0) / tilt_cos
+            att = att | stale
+            f_cmd = np.where(stale, f_fs, f_cmd)
+            R_d = np.where(stale[:, None, None], _yaw_rotmat(psi), R_d)
+            Omega_d = np.where(stale[:, None], 0.0, Omega_d)
+        elif _any(self.failsafe_landed):
+            self.failsafe_landed[:] = False
+        self.failsafe_active = stale
+
+        e_R, e_Omega = attitude_errors(R, R_d, Omega, Omega_d)
+        JO = self.J * Omega
+        gyro = Omega[:, _CYC1] * JO[:, _CYC2] - Omega[:, _CYC2] * JO[:, _CYC1]  # Ω × JΩ
+        M = gyro - self.k_R * e_R - self.k_Omega * e_Omega  # eq. (2)
+        u = self.mix(f_cmd, M)
+
+        rotor = self.mode == MODE_ROTOR
+        if any_stale:
+            rotor = rotor & ~stale
+        if _any(rotor):
+            u_rot = np.minimum(np.maximum(self.cmd_rotor_n, 0.0), self._f_max4)
+            u = np.where(rotor[:, None], u_rot, u)
+        off = ~(att | rotor) | self.killed | self.failsafe_landed | (att & (f_cmd < cfg.idle_thrust_n))
+        if _any(off):
+            u[off] = 0.0
+        self.rotor_setpoint_n = u
+
+        # First-order motor lag, exact discretisation over this tick.
+        if dt_ns == self._nominal_dt_ns:
+            decay = self._nominal_decay
+        else:
+            decay = np.exp(-max(dt_ns, 0) * 1e-9 / self.tau_s)[:, None]
+        self.thrust_n = decay * self.thrust_n + (1.0 - decay) * u
+        return self.thrust_n.copy()
