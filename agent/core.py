@@ -9,6 +9,7 @@ whole trajectory at ``leader.rebroadcast_hz``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -81,7 +82,8 @@ class AgentCore:
         self.track_start_ns = int(round(s.leader.start_s * _NS))
         self.fsm = FlightStateMachine(FlightSchedule(
             takeoff_at_ns=int(round(sch.takeoff_at_s * _NS)), takeoff_s=sch.takeoff_s, goto_s=sch.goto_s,
-            track_start_ns=self.track_start_ns, hover_s=sch.hover_s, land_s=sch.land_s))
+            track_start_ns=self.track_start_ns, track_end_ns=int(round(s.track_end_s * _NS)),
+            hover_s=sch.hover_s, land_s=sch.land_s))
         self.solve_s: list[float] = []
         self.plan_seq = 0
         self.last_plan: PiecewisePolynomial | None = None  # the plan this robot tracks (and broadcasts)
@@ -169,7 +171,7 @@ class AgentCore:
         if self.last_plan is not None:
             cur = self.last_plan.evaluate(t_ns)
         self.last_plan = smooth_transfer(t_ns, 3.0, cur, target)
-        self.fsm.command_hover(t_ns, "failure: silent, parking")
+        self.fsm.command_hover(t_ns, "failure: silent, parking", hold_s=math.inf, plan=self.last_plan)
         out.events.append(("failure", {"kind": "silent", "park": park.tolist()}))
 
     def _follower(self, t_ns: int, out: TickOutput) -> None:
@@ -185,8 +187,7 @@ class AgentCore:
         if self.last_plan is not None and self.last_plan.covers(t_ns):
             initial = self.last_plan.derivatives(t_ns, 3)
         else:
-            initial = self.fsm.reference_derivatives(t_ns, 3) if hasattr(self.fsm, "reference_derivatives") \
-                else np.vstack([self.start_point, np.zeros((3, 4))])
+            initial = self.fsm.reference_derivatives(t_ns, 3)
         plan = self.horizon.update(t_ns, initial, self.neighbours.plans, self.neighbours.weights, self.shape_to)
         self.solve_s.append(self.horizon.last_solve_s)
         self.last_plan = plan

@@ -31,10 +31,13 @@ Design:
   ``max(land_s, (35/16)·h/land_speed_mps)`` (35/16 is the peak-to-mean speed ratio of the degree-7
   rest-to-rest profile, so ``land_speed_mps`` bounds the peak descent speed).
 * Abort paths: :meth:`~FlightStateMachine.command_hover` brakes to a hover from takeoff,
-  goto_start or track (a follower that has no neighbour left) and holds it for ``hold_s``
-  (default ``hover_s``; ``math.inf`` holds until :meth:`~FlightStateMachine.command_land`), then
-  lands; :meth:`~FlightStateMachine.command_land` lands from any airborne phase, and from idle goes
+  goto_start or track (a follower that has no neighbour left), or follows a given plan such as a
+  transfer to a parking point, and holds it for ``hold_s`` (default ``hover_s``; ``math.inf``
+  holds until :meth:`~FlightStateMachine.command_land`), then lands.
+  :meth:`~FlightStateMachine.command_land` lands from any airborne phase, and from idle goes
   straight to landed (the robot never flies).
+* Followers replan a receding-horizon plan that always ends t_h ahead: give them
+  ``track_end_ns`` (the leader's plan end), or they never leave ``track``.
 * Several transitions may fall in one update (e.g. a late first update); each produces its own
   :class:`PhaseEvent`, stamped with the update's time. Yaw is continuous modulo 2π.
 """
@@ -224,6 +227,11 @@ class FlightStateMachine:
         """The polynomial returned by the last update (None before the first)."""
         return self._ref
 
+    def reference_derivatives(self, t_ns: int, up_to: int = 3) -> np.ndarray:
+        """Derivatives 0..up_to of the current reference at ``t_ns``, shape (up_to+1, 4). Valid after
+        the first update."""
+        return self._ref.derivatives(int(t_ns), up_to)
+
     @property
     def thrust_enabled(self) -> bool:
         """False in idle and landed, where the agent sends zero thrust."""
@@ -251,18 +259,32 @@ class FlightStateMachine:
             self._ref = self._last_plan = track_plan
         return self._ref
 
-    def command_hover(self, t_ns: int, reason: str, hold_s: float | None = None) -> bool:
-        """Brake to a hover from takeoff, goto_start or track; hover ``hold_s`` (default
-        ``schedule.hover_s``, ``math.inf`` for until commanded) once stopped, then land. Returns
-        whether the phase changed."""
+    def command_hover(
+        self,
+        t_ns: int,
+        reason: str,
+        hold_s: float | None = None,
+        plan: PiecewisePolynomial | None = None,
+    ) -> bool:
+        """Switch to hover from takeoff, goto_start or track, then land after ``hold_s`` (default
+        ``schedule.hover_s``; ``math.inf`` holds until :meth:`command_land`).
+
+        Without ``plan`` the reference brakes smoothly (``brake_s``) from its current state and hovers
+        where it stops; with ``plan`` (e.g. a transfer to a parking point) hover follows that plan,
+        which holds its end value, and ``hold_s`` counts from the plan's end. Returns whether the
+        phase changed.
+        """
         if self._phase not in (FlightPhase.TAKEOFF, FlightPhase.GOTO_START, FlightPhase.TRACK):
             return False
         t_ns = int(t_ns)
-        T = self.schedule.brake_s
-        d0 = self._ref.derivatives(t_ns, 3)
-        self._ref = transfer_from_state(t_ns, T, d0, d0[0] + 0.5 * T * d0[1])
+        if plan is None:
+            T = self.schedule.brake_s
+            d0 = self._ref.derivatives(t_ns, 3)
+            plan = transfer_from_state(t_ns, T, d0, d0[0] + 0.5 * T * d0[1])
+        self._ref = plan
         hold_s = self.schedule.hover_s if hold_s is None else float(hold_s)
-        self._phase_end_ns = None if math.isinf(hold_s) else self._ref.t_end_ns + _ns(hold_s)
+        stop_ns = max(plan.t_end_ns, t_ns)
+        self._phase_end_ns = None if math.isinf(hold_s) else stop_ns + _ns(hold_s)
         self._switch(t_ns, FlightPhase.HOVER, reason)
         return True
 

@@ -218,7 +218,7 @@ class RecedingHorizonPlanner:
         # One 2π shift per neighbour, chosen at the first sample, keeps its yaw term continuous.
         turns = np.round((vals[:, 0, 0, 3] - shapes[:, 3] - own_yaw) / (2.0 * np.pi))
         shapes[:, 3] += 2.0 * np.pi * turns
-        acc = np.tensordot(w, vals, axes=1)  # (P, k+1, 4)
+        acc = (w @ vals.reshape(n_j, -1)).reshape(n_p, self._k + 1, AXES)
         acc[:, 0, :] -= w @ shapes
         return acc
 
@@ -331,8 +331,8 @@ def _bench_plans(rng: np.random.Generator, n_plans: int, t0_ns: int) -> dict[int
 def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int = 0) -> dict[str, float]:
     """Time :meth:`RecedingHorizonPlanner.update` against 3 neighbours (4-segment degree-7 plans).
 
-    Returns ``{"p50_us", "p99_us", "mean_us", "max_us", "n"}``; plans are rebuilt every 20 calls, as a
-    follower receiving fresh plans would see (this includes the per-plan table build).
+    Returns ``{"p50_us", "p99_us", "mean_us", "max_us", "n"}`` (µs per call; the time includes building
+    the returned PiecewisePolynomial). Nothing is cached per plan, so fresh plans cost the same.
     """
     rng = np.random.default_rng(seed)
     planner = RecedingHorizonPlanner(config)

@@ -5,7 +5,7 @@ The leader's plan is a piecewise polynomial through K keyframes [x, y, z, ψ] mi
     ∫ ‖d⁴r/dt⁴‖² dt  (x, y, z; k = 4)   +   ∫ (d²ψ/dt²)² dt  (ψ; k = 2),          (eq. 3)
 
 subject to passing through every keyframe, continuity at interior knots, end derivatives zero (or free)
-and, optionally, speed/acceleration bounds at sample times. Choices made here (see also docs):
+and, optionally, speed/acceleration bounds at sample times. Choices made here:
 
 * Axes decouple, so each is its own QP. x, y, z share one structure (one factorisation); ψ has its own.
 * Position: degree n (default 7, n ≥ 7 needed to pin 3 end derivatives on one segment); continuity of
@@ -16,7 +16,8 @@ and, optionally, speed/acceleration bounds at sample times. Choices made here (s
   derivatives 1..2k−1 = 3 at interior knots (so yaw jerk is continuous too) and ψ' = 0 at the ends
   unless free. Imposing C³ costs little: on the paper course ∫ψ''² is 0.06 % above the clamped cubic
   spline (the C² optimum).
-* Yaw keyframes are unwrapped first: consecutive differences are wrapped into (−π, π].
+* Yaw keyframes are unwrapped first: consecutive differences are wrapped into (−π, π], so the plan's ψ
+  is continuous and may leave (−π, π].
 * Conditioning: every segment is solved in its own unit time s = τ/T_k ∈ [0, 1]; constraint rows of
   derivative r are scaled by T_c^r and the cost of segment k by T_c^(2k−1), with T_c the mean segment
   duration, so the KKT system is dimensionless and O(1). Coefficients are converted back to seconds
@@ -383,7 +384,7 @@ class _BoundedQP:
         violated by the last answer is added and the QP solved again, until all rows hold. Typically a
         few percent of the rows are ever handed to PIQP, which keeps a solve to a few milliseconds.
         """
-        fixed = 0.0 * np.einsum("gav,va->g", self.G_full, x_star)
+        fixed = np.einsum("gav,va->g", self.G_full, x_star)
         lo, hi = -self.limit - fixed, self.limit - fixed
         tol = _BOUND_TOL * self.limit
         if np.all(np.abs(fixed) <= self.limit):
@@ -469,7 +470,10 @@ class MinimumSnapPlanner:
         return out
 
     def plan_with_times(self, keyframes: np.ndarray, durations_s: np.ndarray, t0_ns: int = 0) -> PiecewisePolynomial:
-        """Minimum-snap plan with given segment durations (s), shape (K−1,); coeffs (K−1, 4, n+1)."""
+        """Minimum-snap plan with given segment durations (s), shape (K−1,); coeffs (K−1, 4, n+1).
+
+        The plan's ψ follows the unwrapped keyframe yaws, so it may leave (−π, π]; wrap when comparing.
+        """
         t_start = time.perf_counter()
         kf = _check_keyframes(keyframes)
         durations = np.ascontiguousarray(durations_s, dtype=float).reshape(-1)

@@ -296,7 +296,7 @@ def limit_tilt(F: np.ndarray, max_tilt_rad: float) -> tuple[np.ndarray, bool]:
     """r3 = F/‖F‖, tilted no further than ``max_tilt_rad`` from e3 (same azimuth); also whether it was
     limited. A force with no upward or horizontal part (free fall asked for) gives r3 = e3."""
     F = np.asarray(F, dtype=float)
-    n = float(np.linalg.norm(F))
+    n = math.sqrt(float(F @ F))
     if n > _EPS and F[2] >= n * math.cos(max_tilt_rad):
         return F / n, False
     h = math.hypot(F[0], F[1])
@@ -315,7 +315,7 @@ def desired_rotation(r3: np.ndarray, yaw: float) -> np.ndarray:
     cy, sy = math.cos(yaw), math.sin(yaw)
     x_c = np.array([cy, sy, 0.0])
     u = _cross(r3, x_c)
-    nu = float(np.linalg.norm(u))
+    nu = math.sqrt(float(u @ u))
     if nu < 1e-6:
         y_c = np.array([-sy, cy, 0.0])
         u = y_c - (y_c @ r3) * r3
@@ -383,9 +383,9 @@ class SE3PositionController:
         R_d = desired_rotation(r3, ref.yaw)
         R = quat_to_rot(q)
         # f = F_des · R e3 with the *measured* attitude (eq. 2), within the actuator range.
-        f = float(np.clip(F @ R[:, 2], self.gains.thrust_min_n, self._f_max))
+        f = min(max(float(F @ R[:, 2]), self.gains.thrust_min_n), self._f_max)
         w_d = desired_body_rate(
-            R_d, float(np.linalg.norm(F)), ref.jerk, ref.yaw, ref.yaw_rate, m, use_jerk=not limited
+            R_d, math.sqrt(float(F @ F)), ref.jerk, ref.yaw, ref.yaw_rate, m, use_jerk=not limited
         )
         self.last_force_n = F
         self.tilt_limited = limited

@@ -183,6 +183,23 @@ def test_command_hover_indefinite_and_command_land():
     assert [e.new for e in fsm.pop_events()] == [Ph.TAKEOFF, Ph.HOVER, Ph.LAND, Ph.LANDED]
 
 
+def test_command_hover_along_a_parking_plan():
+    fsm = FlightStateMachine(FlightSchedule(takeoff_at_ns=0, track_start_ns=5 * S, hover_s=0.5))
+    plan = _plan(5 * S)
+    for t in range(0, 6 * S, TICK):
+        fsm.update(t, GROUND[:3], GROUND[3], plan, START)
+    cur = fsm.reference_derivatives(6 * S, 3)
+    np.testing.assert_allclose(cur, plan.derivatives(6 * S, 3))
+    park = smooth_transfer(6 * S, 3.0, cur[0], cur[0] + np.array([0.0, 2.0, 0.0, 0.0]))
+    assert fsm.command_hover(6 * S, "failure: silent, parking", plan=park)
+    for t in range(6 * S, 9 * S + S // 2, TICK):
+        assert fsm.update(t, GROUND[:3], GROUND[3], plan, START) is park  # the track plan is ignored
+    assert fsm.phase is Ph.HOVER
+    fsm.update(9 * S + S // 2, GROUND[:3], GROUND[3], plan, START)
+    assert fsm.phase is Ph.LAND  # 0.5 s after the parking plan ends
+    np.testing.assert_allclose(fsm.reference.evaluate(9 * S + S // 2), park.evaluate(park.t_end_ns))
+
+
 def test_command_land_from_idle_never_flies():
     fsm = FlightStateMachine(FlightSchedule(takeoff_at_ns=S, track_start_ns=5 * S))
     assert fsm.command_land(0, "robot disabled")

@@ -95,11 +95,21 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+def _die_with_parent() -> None:
+    """Child side of fork: get SIGTERM if the launcher dies (even by SIGKILL), so no orphan flies on."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> _Proc:
     log_path = logs / f"{name.replace('/', '')}.log"
     fh = open(log_path, "wb")  # noqa: SIM115 - the child owns it for its lifetime
     p = subprocess.Popen([sys.executable, "-m", *args], stdout=fh, stderr=subprocess.STDOUT, env=env,
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=_die_with_parent)
     fh.close()
     return _Proc(name, p, log_path)
 
@@ -148,6 +158,7 @@ def launch(cfg: LaunchConfig) -> int:
         world = _spawn("world", ["world.process", *common, "--listen", world_ep, *require], logs, env)
         procs.append(world)
         _wait_port(port, cfg.startup_timeout_s, world.popen)
+        (out / "endpoint").write_text(world_ep + "\n")  # readiness signal: where to connect to watch the run
         conn = ["--connect", world_ep]
         procs.append(_spawn("recorder", ["tools.record", "--fleet", scen.fleet.name, "--out", str(out / "run.mcap"),
                                          *conn], logs, env))

@@ -128,7 +128,33 @@ class PiecewisePolynomial:
 
     def derivatives(self, t_ns, up_to: int = MAX_DERIVATIVE) -> np.ndarray:
         """Stack of derivatives 0..up_to at ``t_ns``: shape (up_to+1, A) or (up_to+1, len(t), A)."""
-        return np.stack([self.evaluate(t_ns, r) for r in range(up_to + 1)])
+        if np.ndim(t_ns) != 0:
+            return np.stack([self.evaluate(t_ns, r) for r in range(up_to + 1)])
+        if not 0 <= up_to <= MAX_DERIVATIVE:
+            raise ValueError(f"up_to must be in 0..{MAX_DERIVATIVE}, got {up_to}")
+        # Scalar fast path (the 100 Hz control loop): locate the segment once, Horner per derivative.
+        t_rel = (int(t_ns) - self.t0_ns) * 1e-9
+        end = float(self._knots_s[-1])
+        out = np.zeros((up_to + 1, self.n_axes))
+        if t_rel <= 0.0:
+            k, tau = 0, 0.0
+        elif t_rel >= end:
+            k, tau = self.n_segments - 1, float(self.durations_s[-1])
+        else:
+            k = int(np.searchsorted(self._knots_s, t_rel, side="right")) - 1
+            k = min(max(k, 0), self.n_segments - 1)
+            tau = t_rel - float(self._knots_s[k])
+        inside = 0.0 <= t_rel <= end
+        for r in range(up_to + 1):
+            if r > 0 and not inside:
+                break
+            c = self._dcoeffs[r][k]
+            acc = c[:, -1].copy()
+            for j in range(c.shape[1] - 2, -1, -1):
+                acc *= tau
+                acc += c[:, j]
+            out[r] = acc
+        return out
 
     def covers(self, t_ns: int) -> bool:
         return self.t0_ns <= t_ns <= self.t_end_ns

@@ -165,7 +165,7 @@ class WorldConfig:
     mocap_noise_m: float = 2e-4
     mocap_att_noise_rad: float = 1e-3
     mocap_latency_ms: float = 5.0
-    mocap_vel_cutoff_hz: float = 30.0
+    mocap_vel_cutoff_hz: float = 15.0
     cmd_timeout_s: float = 0.25
     k_R: tuple[float, float, float] | None = None  # firmware attitude gains (N·m/rad); None: defaults
     k_Omega: tuple[float, float, float] | None = None
@@ -204,7 +204,7 @@ class ScheduleConfig:
     takeoff_s: float = 2.0
     goto_s: float = 2.0
     hover_s: float = 1.0
-    land_s: float = 2.0
+    land_s: float = 4.5
 
     def _check(self, p: str) -> None:
         if self.takeoff_at_s < 0:

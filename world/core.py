@@ -36,7 +36,6 @@ class WorldCore:
         mocap: mocap configuration (defaults if None).
         rng: the only source of randomness (mocap noise).
         cmd_timeout_s: firmware command timeout before the failsafe (s).
-        firmware_params: the parameters the firmware believes (defaults to ``vehicles``).
     """
 
     def __init__(
@@ -47,7 +46,6 @@ class WorldCore:
         mocap: MocapConfig | None = None,
         rng: np.random.Generator | None = None,
         cmd_timeout_s: float = FirmwareConfig.cmd_timeout_s,
-        firmware_params: Sequence[VehicleParams] | None = None,
     ) -> None:
         self.vehicles = tuple(vehicles)
         self.n = n = len(self.vehicles)
@@ -79,8 +77,10 @@ class WorldCore:
         if act != list(range(4 * n)):
             raise RuntimeError("actuators are not ordered vehicle-major")
 
+        # The firmware is part of the vehicle: it knows the vehicle's own (world) parameters, and its
+        # motor lag and saturation are the real rotors'.
         self.firmware = Firmware(
-            firmware_params if firmware_params is not None else self.vehicles,
+            self.vehicles,
             firmware_gains,
             FirmwareConfig(cmd_timeout_s=cmd_timeout_s),
         )

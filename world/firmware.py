@@ -25,7 +25,7 @@ command has ever arrived the motors are off.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -55,7 +55,9 @@ class FirmwareGains:
     N·m·s/rad are J·k_R and J·k_Omega). Near R_d, e_R ≈ θ/2 (θ the rotation vector of R_dᵀR), so a
     roll/pitch axis behaves as θ̈ = −(k_R/2)θ − k_Ω θ̇ driving a 50 ms motor lag. The defaults place
     it at ω_n = 15 rad/s, ζ = 1.05 (k_R = 2·15², k_Ω = 2·1.05·15): a 0.3 rad step settles to 2 % in
-    ≈ 0.44 s with < 1 % overshoot. Yaw is slower (ω_n = 6 rad/s, ζ = 1) to respect its small authority.
+    0.44 s with 0.5 % overshoot in the full simulation (0.49 s / 1.3 % with 30 % more inertia than the
+    gains assume). Yaw is slower (ω_n = 6 rad/s, ζ = 1; a 0.5 rad yaw step settles in ≈ 1 s) to respect
+    its small authority.
     """
 
     k_R: tuple[float, float, float] = (450.0, 450.0, 72.0)
@@ -176,7 +178,7 @@ class Firmware:
         self.gains = gains if gains is not None else FirmwareGains()
         cfg = config if config is not None else FirmwareConfig()
         if cmd_timeout_s is not None:
-            cfg = FirmwareConfig(**{**cfg.__dict__, "cmd_timeout_s": float(cmd_timeout_s)})
+            cfg = replace(cfg, cmd_timeout_s=float(cmd_timeout_s))
         self.config = cfg
         n = len(params)
         self.n = n

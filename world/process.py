@@ -27,11 +27,9 @@ from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, State, Truth
 from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
 from wire.scenario import Scenario, load_scenario
-from world.core import WorldCore
-from world.firmware import FirmwareGains
-from world.mocap import MocapConfig
+from world.factory import build_core
 
-__all__ = ["WorldProcessConfig", "main", "cli", "build_core"]
+__all__ = ["WorldProcessConfig", "main", "cli"]
 
 
 @dataclass(frozen=True)
@@ -41,19 +39,6 @@ class WorldProcessConfig:
     require: tuple[str, ...] = ()  # liveliness names to wait for besides the agents (e.g. "recorder")
     ready_timeout_s: float = 60.0
     log_level: str = "INFO"
-
-
-def build_core(s: Scenario) -> WorldCore:
-    """The simulation core for a scenario (pure; also used by tests and the bench)."""
-    robots = s.vehicle_robots
-    gains = FirmwareGains() if s.world.k_R is None else FirmwareGains(
-        k_R=s.world.k_R, k_Omega=s.world.k_Omega or FirmwareGains().k_Omega)
-    mocap = MocapConfig(rate_hz=s.world.mocap_hz, noise_pos_m=s.world.mocap_noise_m,
-                        noise_att_rad=s.world.mocap_att_noise_rad, latency_ms=s.world.mocap_latency_ms,
-                        vel_cutoff_hz=s.world.mocap_vel_cutoff_hz)
-    rng = np.random.default_rng(np.random.SeedSequence(s.fleet.seed, spawn_key=(0x574F524C,)))
-    return WorldCore([s.world_params(r.id) for r in robots], np.array([r.start for r in robots], float),
-                     gains, mocap, rng, cmd_timeout_s=s.world.cmd_timeout_s)
 
 
 class _World:
@@ -137,7 +122,7 @@ class _World:
         for k in np.flatnonzero(on != self.was_on_ground):
             self.events.emit(t_ns, "ground_contact" if on[k] else "airborne", robot=self.ids[k])
         self.was_on_ground = on
-        for pair in self.core.collisions():
+        for pair in self.core.pop_collisions():
             if pair not in self.collided:
                 self.collided.add(pair)
                 self.events.emit(t_ns, "collision", robots=list(pair))

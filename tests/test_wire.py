@@ -1,0 +1,230 @@
+"""The wire contract: every message round-trips, every malformed payload is refused with a clear error."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from wire.keys import Keys, parse_key
+from wire.messages import Clock, Command, Event, Plan, State, Status, Truth, WireError
+from wire.poly import PiecewisePolynomial
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+ids = st.integers(1, 64)
+times = st.integers(0, 10**12)
+
+
+def _unit(v):
+    v = np.asarray(v, float)
+    n = np.linalg.norm(v)
+    return np.array([1.0, 0, 0, 0]) if n < 1e-3 else v / n
+
+
+vec3 = st.lists(finite, min_size=3, max_size=3)
+quat = st.lists(st.floats(-1, 1), min_size=4, max_size=4).map(_unit)
+
+
+@settings(max_examples=60, deadline=None)
+@given(i=ids, t=times, p=vec3, v=vec3, q=quat, w=vec3, f=st.lists(st.floats(0, 5), min_size=4, max_size=4))
+def test_state_and_truth_round_trip(i, t, p, v, q, w, f):
+    s = State(i, t, p, v, q, w)
+    s2 = State.from_bytes(s.to_bytes(), expect_id=i)
+    assert s2.id == i and s2.t_ns == t
+    np.testing.assert_allclose(s2.p, p)
+    np.testing.assert_allclose(s2.q, q, atol=1e-12)
+    tr = Truth(i, t, p, v, q, w, f)
+    tr2 = Truth.from_bytes(tr.to_bytes(), expect_id=i)
+    np.testing.assert_allclose(tr2.f, f)
+
+
+@settings(max_examples=40, deadline=None)
+@given(i=ids, seq=st.integers(0, 10**9), t=times, thrust=st.floats(0, 20), q=quat, w=vec3,
+       f=st.lists(st.floats(0, 5), min_size=4, max_size=4))
+def test_command_round_trip(i, seq, t, thrust, q, w, f):
+    a = Command(i, seq, t, "attitude", thrust=thrust, q_d=q, w_d=w)
+    a2 = Command.from_bytes(a.to_bytes(), expect_id=i)
+    assert a2.mode == "attitude" and math.isclose(a2.thrust, thrust)
+    np.testing.assert_allclose(a2.w_d, w)
+    r = Command.from_bytes(Command(i, seq, t, "rotor", f=f).to_bytes(), expect_id=i)
+    np.testing.assert_allclose(r.f, f)
+    assert Command.from_bytes(Command(i, seq, t, "off").to_bytes()).mode == "off"
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(i=ids, m=st.integers(1, 8), n=st.integers(1, 10), seed=st.integers(0, 2**31))
+def test_plan_round_trip_float32(i, m, n, seed):
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(0.1, 3.0, m)
+    c = rng.normal(size=(m, 4, n))
+    p = Plan(i, 3, 10, "follower", 5, d, c)
+    p2 = Plan.from_bytes(p.to_bytes(), expect_id=i)
+    np.testing.assert_allclose(p2.coeffs, c, rtol=1e-6, atol=1e-6)  # float32 on the wire
+    np.testing.assert_allclose(p2.durations, d, rtol=1e-6)
+    assert p2.to_polynomial().n_segments == m
+
+
+def test_other_messages_round_trip():
+    c = Clock.from_bytes(Clock(10, 1, 99).to_bytes())
+    assert (c.t_ns, c.tick, c.epoch_ns) == (10, 1, 99)
+    s = Status.from_bytes(Status(2, 5, "track", {1: 0.5, 3: 0.5}, {1: 0.01}, {"solve_us_p50": 12.0}).to_bytes(), 2)
+    assert s.weights == {1: 0.5, 3: 0.5} and s.ages == {1: 0.01}
+    e = Event.from_bytes(Event(5, "phase", "agent/1", {"new": "track"}).to_bytes())
+    assert e.details == {"new": "track"} and e.source == "agent/1"
+
+
+def test_follower_plan_fits_the_radio():
+    p = Plan(2, 1, 10**10, "follower", 10**10, [1.5], np.random.default_rng(0).normal(size=(1, 4, 8)))
+    assert len(p.to_bytes()) <= 300
+
+
+def _good_state():
+    return {"id": 1, "t_ns": 5, "p": [0, 0, 1], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]}
+
+
+@pytest.mark.parametrize(
+    "mutate, needle",
+    [
+        (lambda d: d.pop("p"), "State.p from sender 1: missing field"),
+        (lambda d: d.update(p=[0, 0]), "State.p from sender 1: must have shape 3"),
+        (lambda d: d.update(p=[0, float("nan"), 1]), "NaN or Inf"),
+        (lambda d: d.update(v=[0, float("inf"), 1]), "State.v"),
+        (lambda d: d.update(q=[2, 0, 0, 0]), "quaternion must be unit"),
+        (lambda d: d.update(id="one"), "State.id"),
+        (lambda d: d.update(t_ns=-1), "State.t_ns"),
+        (lambda d: d.update(t_ns=1.5), "must be an integer"),
+        (lambda d: d.update(p="abc"), "State.p"),
+        (lambda d: d.update(id=2), "claims sender 2 but arrived on the key of 1"),
+    ],
+)
+def test_malformed_state_refused(mutate, needle):
+    d = _good_state()
+    mutate(d)
+    with pytest.raises(WireError) as ei:
+        State.from_bytes(msgpack.packb(d), expect_id=1)
+    assert needle in str(ei.value)
+
+
+@pytest.mark.parametrize(
+    "payload, needle",
+    [
+        (b"\xc1", "not MessagePack"),
+        (msgpack.packb([1, 2, 3]), "not a map"),
+        (msgpack.packb({"id": 1, "seq": 0, "t_ns": 0, "mode": "warp"}), "Command.mode"),
+        (msgpack.packb({"id": 1, "seq": 0, "t_ns": 0, "mode": "attitude", "thrust": -1.0, "q_d": [1, 0, 0, 0],
+                        "w_d": [0, 0, 0]}), "Command.thrust"),
+        (msgpack.packb({"id": 1, "seq": 0, "t_ns": 0, "mode": "rotor", "f": [1, 1, -1, 1]}), "Command.f"),
+        (msgpack.packb({"id": 1, "seq": 0, "t_ns": 0, "mode": "attitude", "thrust": 5.0}), "Command.q_d"),
+    ],
+)
+def test_malformed_command_refused(payload, needle):
+    with pytest.raises(WireError) as ei:
+        Command.from_bytes(payload, expect_id=1)
+    assert needle in str(ei.value)
+
+
+@pytest.mark.parametrize(
+    "fields, needle",
+    [
+        ({"durations": []}, "at least one segment"),
+        ({"durations": [1.0, -1.0]}, "must be > 0"),
+        ({"coeffs": [[[0.0] * 8] * 3]}, "Plan.coeffs"),
+        ({"coeffs": [[[0.0] * 8] * 4, [[0.0] * 8] * 4]}, "Plan.coeffs"),
+        ({"role": "boss"}, "Plan.role"),
+        ({"t0_ns": "soon"}, "Plan.t0_ns"),
+    ],
+)
+def test_malformed_plan_refused(fields, needle):
+    d = {"id": 2, "seq": 1, "t_ns": 0, "role": "follower", "t0_ns": 0, "durations": [1.0],
+         "coeffs": [[[0.0] * 8] * 4]}
+    d.update(fields)
+    with pytest.raises(WireError) as ei:
+        Plan.from_bytes(msgpack.packb(d), expect_id=2)
+    assert needle in str(ei.value)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200))
+def test_garbage_never_escapes_as_another_exception(data):
+    for cls in (Clock, State, Truth, Command, Plan, Status, Event):
+        try:
+            cls.from_bytes(data, expect_id=1)
+        except WireError:
+            pass
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.dictionaries(st.sampled_from(["id", "t_ns", "p", "v", "q", "w", "f", "seq", "mode", "durations", "coeffs",
+                                        "role", "t0_ns", "thrust", "q_d", "w_d", "kind"]),
+                       st.one_of(st.integers(-5, 5), st.floats(), st.text(max_size=3),
+                                 st.lists(st.floats(), max_size=5), st.none())))
+def test_random_maps_refused_cleanly(d):
+    data = msgpack.packb(d)
+    for cls in (Clock, State, Truth, Command, Plan, Status, Event):
+        try:
+            cls.from_bytes(data, expect_id=1)
+        except WireError:
+            pass
+
+
+def test_keys_round_trip():
+    k = Keys("f1")
+    assert parse_key(k.state(3)).sender == 3
+    pk = parse_key(k.rx_plan(2, 4))
+    assert (pk.kind, pk.receiver, pk.sender) == ("rx", 2, 4)
+    assert parse_key(k.event("agent/1")).source == "agent/1"
+    with pytest.raises(ValueError, match="robot id"):
+        parse_key("formflight/f1/state/x")
+    with pytest.raises(ValueError, match="no meaning"):
+        parse_key("formflight/f1/bogus")
+
+
+# ------------------------------------------------------------------------- the polynomial plan
+
+
+def _random_poly(seed=0, m=3, n=8):
+    rng = np.random.default_rng(seed)
+    return PiecewisePolynomial(2_000_000_000, rng.uniform(0.5, 2.0, m), rng.normal(size=(m, 4, n)))
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 4])
+def test_poly_derivatives_match_finite_differences(r):
+    p = _random_poly()
+    h_ns = 20_000  # 20 µs
+    t = p.t0_ns + np.array([300_000_000, 1_200_000_000, 2_500_000_000])
+    lo, hi = p.evaluate(t - h_ns, r - 1), p.evaluate(t + h_ns, r - 1)
+    fd = (hi - lo) / (2 * h_ns * 1e-9)
+    np.testing.assert_allclose(p.evaluate(t, r), fd, rtol=1e-5, atol=1e-5)
+
+
+def test_poly_holds_beyond_its_ends():
+    p = _random_poly()
+    before, after = p.t0_ns - 10**9, p.t_end_ns + 10**9
+    np.testing.assert_allclose(p.evaluate(before), p.evaluate(p.t0_ns))
+    np.testing.assert_allclose(p.evaluate(after), p.evaluate(p.t_end_ns), rtol=1e-12)
+    for r in range(1, 5):
+        assert not np.any(p.evaluate(before, r)) and not np.any(p.evaluate(after, r))
+    assert p.derivatives(after).shape == (5, 4)
+
+
+def test_poly_vector_matches_scalar_and_horner():
+    p = _random_poly(1)
+    ts = np.linspace(p.t0_ns, p.t_end_ns, 17).astype(np.int64)
+    vec = p.evaluate(ts)
+    for k, t in enumerate(ts):
+        np.testing.assert_allclose(vec[k], p.evaluate(int(t)))
+    # one segment by hand, ascending powers
+    c = p.coeffs[0, 0]
+    tau = 0.3
+    assert math.isclose(p.evaluate(p.t0_ns + 300_000_000)[0], sum(c[j] * tau**j for j in range(len(c))), rel_tol=1e-12)
+
+
+def test_poly_refuses_bad_shapes():
+    with pytest.raises(ValueError):
+        PiecewisePolynomial(0, [1.0], np.zeros((2, 4, 3)))
+    with pytest.raises(ValueError):
+        PiecewisePolynomial(0, [0.0], np.zeros((1, 4, 3)))
