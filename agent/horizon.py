@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from math import factorial
+from math import comb, factorial
 
 import numpy as np
 
@@ -60,8 +60,6 @@ def kappa_for_pole(a: float, k: int = 4) -> tuple[float, ...]:
 
     From (1 − λ²/a²)^k = Σ_j (−1)ʲ κ_j λ^{2j}: κ_j = C(k, j) / a^{2j}.
     """
-    from math import comb
-
     return tuple(comb(k, j) / a ** (2 * j) for j in range(1, k + 1))
 
 
@@ -345,8 +343,6 @@ def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int =
     times = np.empty(n)
     for i in range(n):
         t_c = (i % 20) * 50_000_000
-        if i % 20 == 0:
-            plans = _bench_plans(rng, 3, 0)
         t0 = time.perf_counter_ns()
         planner.update(t_c, initial, plans, weights, shape_to)
         times[i] = (time.perf_counter_ns() - t0) * 1e-3

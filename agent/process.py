@@ -19,13 +19,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from wire.transport import Endpoints, declare_alive, open_session, watch_alive
-
 from agent.core import AgentCore, StateEstimate
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, Plan, State, Status
 from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
 from wire.scenario import Scenario, load_scenario
+from wire.transport import Endpoints, declare_alive, open_session, watch_alive
 
 __all__ = ["AgentProcessConfig", "main", "cli"]
 
@@ -131,7 +130,7 @@ class _Agent:
 
     def run(self) -> int:
         s = self.s
-        declare_alive(self.session, s.fleet.name, f"agent/{self.id}")
+        self.token = declare_alive(self.session, s.fleet.name, f"agent/{self.id}")
         self.log.info("robot %d (%s) ready; %s", self.id, self.core.role,
                       "via netem" if self.via_netem else "listening to plans directly")
         end_ns = s.duration_ns

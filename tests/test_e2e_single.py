@@ -45,7 +45,7 @@ def test_single_flies_the_course_in_lockstep(children, tmp_path):
         sub.undeclare()
     rc = launcher.wait(timeout=540)
     log = (tmp_path / "launcher.log").read_text()
-    assert rc == 0, log[-3000:]
+    assert rc == 0, log[-6000:]
 
     run = load_run(out)
     t0 = int(scen.leader.start_s * 1e9)

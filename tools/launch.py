@@ -22,11 +22,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from wire.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session
-
 from wire.keys import Keys
 from wire.messages import Clock
 from wire.scenario import Scenario, load_scenario
+from wire.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session
 
 __all__ = ["LaunchConfig", "launch", "DEFAULT_SCENARIO"]
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from tools.mcaplog import channel_counts, load_msgpack
+from tools.mcaplog import channel_counts, iter_messages, load_msgpack
 from wire.formation import wrap_angle
 from wire.messages import Plan, WireError
 from wire.poly import PiecewisePolynomial
@@ -33,28 +33,26 @@ class RunData:
         self.events: list[dict[str, Any]] = []
         self.status: dict[int, list[dict[str, Any]]] = defaultdict(list)
         truth = defaultdict(list)
-        for topic, _t, d in load_msgpack(self.path, "*/truth/*"):
+        for topic, _t, d in load_msgpack(self.path, "**/truth/*"):
             truth[int(topic.rsplit("/", 1)[1])].append((d["t_ns"], d["p"], d["q"]))
         for i, rows in truth.items():
             rows.sort(key=lambda r: r[0])
             self.truth_t[i] = np.array([r[0] for r in rows], dtype=np.int64)
             self.truth_p[i] = np.array([r[1] for r in rows], dtype=float)
             self.truth_q[i] = np.array([r[2] for r in rows], dtype=float)
-        import msgpack
-
-        for topic, _t, d in load_msgpack(self.path, "*/plan/*"):
+        for topic, _t, payload in iter_messages(self.path, topic_glob="**/plan/*"):
             i = int(topic.rsplit("/", 1)[1])
             try:
-                plan = Plan.from_bytes(msgpack.packb(d, use_bin_type=True, use_single_float=True), expect_id=i)
+                plan = Plan.from_bytes(payload, expect_id=i)
             except WireError:
                 continue
             self.plans[i].append((plan.t_ns, plan.to_polynomial()))
-            self.plan_bytes[i].append(len(msgpack.packb(d, use_bin_type=True, use_single_float=True)))
+            self.plan_bytes[i].append(len(payload))
         for i in self.plans:
             self.plans[i].sort(key=lambda r: r[0])
-        for topic, _t, d in load_msgpack(self.path, "*/event/**"):
+        for topic, _t, d in load_msgpack(self.path, "**/event/**"):
             self.events.append({**d, "topic": topic})
-        for topic, _t, d in load_msgpack(self.path, "*/status/*"):
+        for topic, _t, d in load_msgpack(self.path, "**/status/*"):
             self.status[int(topic.rsplit("/", 1)[1])].append(d)
 
     def plan_in_force(self, i: int, t_ns: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ extrapolated.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from math import factorial
 
 import numpy as np
@@ -18,6 +19,14 @@ __all__ = ["PiecewisePolynomial", "MAX_DERIVATIVE", "horner", "derivative_coeffs
 MAX_DERIVATIVE = 4
 
 
+@lru_cache(maxsize=64)
+def _falling_factorials(n1: int, order: int) -> np.ndarray:
+    """k!/(k−order)! for k = order..n1−1 (cached: plans are built at 20 Hz per neighbour)."""
+    out = np.array([factorial(k) // factorial(k - order) for k in range(order, n1)], dtype=float)
+    out.setflags(write=False)
+    return out
+
+
 def derivative_coeffs(coeffs: np.ndarray, order: int) -> np.ndarray:
     """Ascending-power coefficients (last axis) of the ``order``-th derivative."""
     n1 = coeffs.shape[-1]
@@ -25,9 +34,7 @@ def derivative_coeffs(coeffs: np.ndarray, order: int) -> np.ndarray:
         return coeffs
     if order >= n1:
         return np.zeros(coeffs.shape[:-1] + (1,))
-    i = np.arange(order, n1)
-    fall = np.array([factorial(k) // factorial(k - order) for k in i], dtype=float)
-    return coeffs[..., order:] * fall
+    return coeffs[..., order:] * _falling_factorials(n1, order)
 
 
 def horner(coeffs: np.ndarray, tau: np.ndarray) -> np.ndarray:

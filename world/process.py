@@ -21,12 +21,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from wire.transport import Endpoints, declare_alive, open_session, wait_alive, watch_alive
 
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, State, Truth
 from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
 from wire.scenario import Scenario, load_scenario
+from wire.transport import Endpoints, declare_alive, open_session, wait_alive, watch_alive
 from world.factory import build_core
 
 __all__ = ["WorldProcessConfig", "main", "cli"]
@@ -147,7 +147,7 @@ class _World:
     def run(self) -> int:
         s = self.s
         names = sorted(set(self.agent_names.values()) | set(self.cfg.require))
-        declare_alive(self.session, s.fleet.name, "world")
+        self.token = declare_alive(self.session, s.fleet.name, "world")
         self.log.info("waiting for %s", names)
         wait_alive(self.session, s.fleet.name, names, self.cfg.ready_timeout_s)
         self.log.info("all ready: %d vehicles, %s clock, %.1f s", len(self.ids), s.fleet.clock, s.duration_s)

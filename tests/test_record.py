@@ -1,0 +1,419 @@
+"""Zenoh session helper, recorder process and MCAP reading: real processes, real sessions."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from tools.mcaplog import channel_counts, iter_messages, load_msgpack, time_span, topic_matches
+from tools.record import RecorderConfig, _flush_chunk, _t_ns_of, main
+from wire.transport import (
+    Endpoints,
+    declare_alive,
+    free_tcp_port,
+    loopback_endpoint,
+    open_session,
+    wait_alive,
+    watch_alive,
+    zenoh_config,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@pytest.fixture
+def procs():
+    """Child processes started by a test; every one is killed on the way out, pass or fail."""
+    started: list[subprocess.Popen] = []
+    try:
+        yield started
+    finally:
+        for p in started:
+            if p.poll() is None:
+                p.kill()
+        for p in started:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _start_recorder(procs, fleet: str, out: Path, port: int) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "tools.record", "--fleet", fleet, "--out", str(out),
+           "--listen", loopback_endpoint(port)]
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    procs.append(p)
+    return p
+
+
+def _poll(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+# ---------------------------------------------------------------- transport
+
+
+def test_zenoh_config_sets_mode_endpoints_and_scouting(tmp_path):
+    ep = Endpoints(connect=("tcp/127.0.0.1:7999",), mode="peer")
+    c = zenoh_config(ep)
+    assert json.loads(c.get_json("mode")) == "peer"
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+    # Peer on loopback only: listens on loopback so gossip advertises reachable locators.
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("scouting/gossip/enabled")) is True
+
+    cfg = tmp_path / "z.json5"
+    cfg.write_text('{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:7001"] }, '
+                   'scouting: { multicast: { enabled: true } } }')
+    c = zenoh_config(Endpoints(mode="client", connect=("tcp/10.0.0.1:7447",), config_file=str(cfg)))
+    assert json.loads(c.get_json("mode")) == "client"
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7001"]  # from the file
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is True  # the file wins
+    with pytest.raises(ValueError):
+        Endpoints(mode="bogus")
+    assert loopback_endpoint(1234) == "tcp/127.0.0.1:1234"
+    assert 0 < free_tcp_port() < 65536
+
+
+def _exchange_once(hub_ep: str, fleet: str) -> None:
+    with (
+        open_session(Endpoints(listen=(hub_ep,))) as hub,
+        open_session(Endpoints(connect=(hub_ep,))) as a,
+        open_session(Endpoints(connect=(hub_ep,))) as b,
+    ):
+        got: dict[str, list[bytes]] = {"a": [], "b": []}
+        cond = threading.Condition()
+
+        def _sink(name):
+            def _cb(sample):
+                with cond:
+                    got[name].append(sample.payload.to_bytes())
+                    cond.notify_all()
+            return _cb
+
+        sub_a = a.declare_subscriber(f"formflight/{fleet}/to/a", _sink("a"))
+        sub_b = b.declare_subscriber(f"formflight/{fleet}/to/b", _sink("b"))
+        tok_a = declare_alive(a, fleet, "a")
+        tok_b = declare_alive(b, fleet, "b")
+        # (whether a session's own token shows in its liveliness history varies: not asserted)
+        assert "b" in wait_alive(a, fleet, ["b"], 10)
+        assert "a" in wait_alive(b, fleet, ["a"], 10)
+        # Published right after readiness: nothing may be lost to subscription propagation.
+        for i in range(5):
+            a.put(f"formflight/{fleet}/to/b", b"a->b %d" % i)
+            b.put(f"formflight/{fleet}/to/a", b"b->a %d" % i)
+        with cond:
+            assert cond.wait_for(lambda: len(got["a"]) == 5 and len(got["b"]) == 5, timeout=5), got
+        assert got["b"] == [b"a->b %d" % i for i in range(5)]
+        assert got["a"] == [b"b->a %d" % i for i in range(5)]
+        # a and b talk directly (they learnt each other by gossip), and both know the hub.
+        assert b.info.zid() in a.info.peers_zid()
+        assert hub.info.zid() in a.info.peers_zid() and hub.info.zid() in b.info.peers_zid()
+        for e in (sub_a, sub_b, tok_a, tok_b):
+            e.undeclare()
+
+
+@pytest.mark.timeout(60)
+def test_two_peers_through_a_listening_peer_exchange_messages():
+    hub_ep = loopback_endpoint(free_tcp_port())
+    for trial in range(3):
+        _exchange_once(hub_ep, f"t-hub{trial}")
+
+
+@pytest.mark.timeout(60)
+def test_wait_alive_times_out_naming_the_missing():
+    ep = loopback_endpoint(free_tcp_port())
+    with open_session(Endpoints(listen=(ep,))) as s, open_session(Endpoints(connect=(ep,))) as other:
+        tok = declare_alive(other, "t-miss", "agent/1")
+        assert "agent/1" in wait_alive(s, "t-miss", ["agent/1"], 10)
+        t0 = time.monotonic()
+        with pytest.raises(TimeoutError, match=r"agent/2, world"):
+            wait_alive(s, "t-miss", ["agent/1", "agent/2", "world"], 0.3)
+        assert 0.3 <= time.monotonic() - t0 < 2.0
+        tok.undeclare()
+
+
+_CHILD = r"""
+import sys, time
+from wire.transport import Endpoints, declare_alive, open_session
+with open_session(Endpoints(connect=(sys.argv[1],))) as s:
+    token = declare_alive(s, "t-kill", "agent/7")
+    time.sleep(120)
+"""
+
+
+@pytest.mark.timeout(60)
+def test_token_disappears_when_owner_is_sigkilled(procs):
+    ep = loopback_endpoint(free_tcp_port())
+    with open_session(Endpoints(listen=(ep,))) as s:
+        events: list[tuple[str, bool, float]] = []
+        cond = threading.Condition()
+
+        def _on_change(name, alive):
+            with cond:
+                events.append((name, alive, time.monotonic()))
+                cond.notify_all()
+
+        watcher = watch_alive(s, "t-kill", _on_change)
+        p = subprocess.Popen([sys.executable, "-c", _CHILD, ep], cwd=REPO)
+        procs.append(p)
+        wait_alive(s, "t-kill", ["agent/7"], 20)
+        t_kill = time.monotonic()
+        p.send_signal(signal.SIGKILL)
+        with cond:
+            assert cond.wait_for(lambda: ("agent/7", False) in [(n, a) for n, a, _ in events], timeout=15)
+        t_gone = next(t for n, a, t in events if n == "agent/7" and not a)
+        watcher.undeclare()
+    lag = t_gone - t_kill
+    print(f"liveliness token gone {lag * 1e3:.1f} ms after SIGKILL")
+    assert ("agent/7", True) in [(n, a) for n, a, _ in events]
+    assert lag < 2.0  # the TCP link drops at once on loopback; far below the 10 s lease
+
+
+# ---------------------------------------------------------------- recorder
+
+
+@pytest.mark.timeout(60)
+def test_recorder_process_sigterm_writes_exact_file(tmp_path, procs):
+    fleet, port = "t-rec", free_tcp_port()
+    out = tmp_path / "run.mcap"
+    rec = _start_recorder(procs, fleet, out, port)
+    n = 40
+    sent: dict[str, list[tuple[int, bytes]]] = {}
+    with open_session(Endpoints(connect=(loopback_endpoint(port),))) as s:
+        wait_alive(s, fleet, ["recorder"], 20)
+        keys = [f"formflight/{fleet}/truth/1", f"formflight/{fleet}/clock"]
+        t_ns = 1_000_000_000
+        for i in range(n):
+            for k, key in enumerate(keys):
+                t_ns += 1_000_000 + k
+                payload = msgpack.packb({"t_ns": t_ns, "id": 1, "i": i, "p": [0.1 * i, 0.0, 1.0]})
+                s.put(key, payload)
+                sent.setdefault(key, []).append((t_ns, payload))
+        garbage_key = f"formflight/{fleet}/event/test"
+        garbage = b"\xc1\xc1 not msgpack \x00\xff"
+        s.put(garbage_key, garbage)
+        # Delivery observed, not slept on: the recorder flushes every 0.5 s.
+        _poll(lambda: sum(channel_counts(out).values()) == 2 * n + 1, 15, "all messages in the file")
+    rec.send_signal(signal.SIGTERM)
+    assert rec.wait(timeout=15) == 0, rec.stderr.read().decode()
+
+    assert channel_counts(out) == {keys[0]: n, keys[1]: n, garbage_key: 1}
+    for key in keys:
+        got = [(t, data) for _topic, t, data in iter_messages(out, topics=[key])]
+        assert got == sent[key]
+    # Undecodable: stamped with the last t_ns the recorder saw.
+    assert list(iter_messages(out, topic_glob="formflight/*/event/**")) == [(garbage_key, t_ns, garbage)]
+    assert time_span(out) == (sent[keys[0]][0][0], t_ns)
+    loaded = load_msgpack(out, f"formflight/{fleet}/**")
+    assert len(loaded) == 2 * n and loaded.skipped == 1
+    assert [t for _k, t, _d in loaded] == sorted(t for v in sent.values() for t, _ in v)
+
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == ""
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 2 * n + 1
+        assert {c.topic for c in summary.channels.values()} == {*keys, garbage_key}
+        assert all(c.schema_id == 0 and c.message_encoding == "msgpack" for c in summary.channels.values())
+        assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        seqs: dict[str, list[int]] = {}
+        wall = time.time_ns()
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            seqs.setdefault(channel.topic, []).append(message.sequence)
+            assert wall - 60e9 < message.publish_time <= wall  # wall-clock receive time
+    assert seqs == {keys[0]: list(range(n)), keys[1]: list(range(n)), garbage_key: [0]}
+
+
+@pytest.mark.timeout(60)
+def test_recorder_sigkill_leaves_recent_readable_prefix(tmp_path, procs):
+    fleet, port = "t-kill9", free_tcp_port()
+    out = tmp_path / "run.mcap"
+    rec = _start_recorder(procs, fleet, out, port)
+    flush_interval_s = RecorderConfig(fleet, out, Endpoints()).flush_interval_s
+    sent: dict[str, list[bytes]] = {}
+    with open_session(Endpoints(connect=(loopback_endpoint(port),))) as s:
+        wait_alive(s, fleet, ["recorder"], 20)
+        keys = [f"formflight/{fleet}/state/1", f"formflight/{fleet}/cmd/1"]
+        start = time.monotonic()
+        i = 0
+        while time.monotonic() - start < 2.2:
+            for key in keys:
+                payload = msgpack.packb({"t_ns": time.time_ns(), "id": 1, "seq": i})
+                s.put(key, payload)
+                sent.setdefault(key, []).append(payload)
+            i += 1
+            time.sleep(0.005)
+        kill_ns = time.time_ns()
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(timeout=10)
+    assert rec.returncode == -signal.SIGKILL
+
+    assert out.read_bytes()[-8:] != _MCAP_MAGIC  # no footer: the file really is unfinished
+    got = list(iter_messages(out))
+    assert got, "nothing readable"
+    last_t = max(t for _k, t, _d in got)
+    lag_s = (kill_ns - last_t) * 1e-9
+    print(f"SIGKILL: {len(got)} readable of {sum(map(len, sent.values()))} sent; newest {lag_s:.3f} s old")
+    assert 0 <= lag_s <= 1.0 + flush_interval_s
+    for key in keys:
+        mine = [d for k, _t, d in got if k == key]
+        assert mine == sent[key][: len(mine)]  # a contiguous, byte-identical prefix
+    assert channel_counts(out) == {k: sum(1 for kk, _t, _d in got if kk == k) for k in keys}
+    lo, hi = time_span(out)
+    assert hi == last_t and lo == min(t for _k, t, _d in got)
+
+
+@pytest.mark.timeout(60)
+def test_recorder_main_in_process_stops_on_event(tmp_path):
+    fleet, ep = "t-inproc", loopback_endpoint(free_tcp_port())
+    out = tmp_path / "sub" / "run.mcap"
+    stop = threading.Event()
+    result: list[int] = []
+    cfg = RecorderConfig(fleet=fleet, out_path=out, endpoints=Endpoints(listen=(ep,)), flush_interval_s=0.1)
+    th = threading.Thread(target=lambda: result.append(main(cfg, stop)))
+    th.start()
+    try:
+        with open_session(Endpoints(connect=(ep,))) as s:
+            wait_alive(s, fleet, ["recorder"], 20)
+            s.put(f"formflight/{fleet}/status/2", msgpack.packb({"id": 2}))  # no t_ns: stamped 0
+            s.put(f"formflight/{fleet}/status/2", msgpack.packb({"id": 2, "t_ns": 5}))
+            s.put(f"formflight/{fleet}/status/2", msgpack.packb([1, 2]))  # not a map: last t_ns
+            s.put("formflight/other-fleet/clock", msgpack.packb({"t_ns": 9}))  # another fleet
+            _poll(lambda: channel_counts(out).get(f"formflight/{fleet}/status/2") == 3, 10, "messages")
+    finally:
+        stop.set()
+        th.join(timeout=20)
+    assert result == [0]
+    assert [t for _k, t, _d in iter_messages(out)] == [0, 5, 5]
+    assert list(channel_counts(out)) == [f"formflight/{fleet}/status/2"]
+
+
+def test_t_ns_of():
+    assert _t_ns_of(msgpack.packb({"t_ns": 42, "x": 1})) == 42
+    assert _t_ns_of(msgpack.packb({"t_ns": -1})) is None
+    assert _t_ns_of(msgpack.packb({"t_ns": True})) is None
+    assert _t_ns_of(msgpack.packb({"t_ns": 1.5})) is None
+    assert _t_ns_of(msgpack.packb({1: 2})) is None
+    assert _t_ns_of(msgpack.packb([1, 2])) is None
+    assert _t_ns_of(b"\xc1") is None
+    assert _t_ns_of(b"") is None
+
+
+# ---------------------------------------------------------------- MCAP reading
+
+
+def _write_flushed(path: Path, n: int, every: int) -> list[int]:
+    """n messages on two topics, _flush_chunk after every `every`; returns file size after each flush."""
+    ends = []
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start()
+        ch = [w.register_channel(f"formflight/f/k/{j}", "msgpack", 0) for j in range(2)]
+        for i in range(n):
+            w.add_message(ch[i % 2], log_time=1000 + i, data=msgpack.packb({"t_ns": 1000 + i}), publish_time=0)
+            if (i + 1) % every == 0:
+                _flush_chunk(w, f, fsync=False)
+                ends.append((f.tell(), i + 1))
+    return ends
+
+
+def test_flush_chunk_makes_unfinished_file_readable(tmp_path):
+    path = tmp_path / "open.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start()
+        ch = w.register_channel("formflight/f/a", "msgpack", 0)
+        for i in range(7):
+            w.add_message(ch, log_time=10 * i, data=b"%d" % i, publish_time=0)
+        assert list(iter_messages(path)) == []  # still in the open chunk, not on disk
+        _flush_chunk(w, f, fsync=True)
+        assert list(iter_messages(path)) == [("formflight/f/a", 10 * i, b"%d" % i) for i in range(7)]
+        w.add_message(ch, log_time=70, data=b"7", publish_time=0)
+        _flush_chunk(w, f, fsync=False)
+        assert len(list(iter_messages(path))) == 8
+        assert channel_counts(path) == {"formflight/f/a": 8} and time_span(path) == (0, 70)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 60), every=st.integers(1, 12), cut=st.floats(0.0, 1.0))
+def test_truncated_file_reads_the_flushed_prefix(tmp_path_factory, n, every, cut):
+    path = tmp_path_factory.mktemp("trunc") / "t.mcap"
+    ends = _write_flushed(path, n, every)
+    data = path.read_bytes()
+    size = int(cut * len(data))
+    path.write_bytes(data[:size])
+    got = list(iter_messages(path))
+    # Every message of the flushes wholly before the cut; the torn flush counts too when its chunk
+    # record is whole and only its message indexes are cut. In order, byte-identical.
+    complete = max((count for end, count in ends if end <= size), default=0)
+    torn = min((count for end, count in ends if end > size), default=complete)
+    k = len(got)
+    assert k in (complete, torn)
+    assert [t for _k, t, _d in got] == [1000 + i for i in range(k)]
+    assert [d for _k, _t, d in got] == [msgpack.packb({"t_ns": 1000 + i}) for i in range(k)]
+    assert sum(channel_counts(path).values()) == k
+    glob = list(iter_messages(path, topic_glob="formflight/*/k/1"))
+    assert [t for _k, t, _d in glob] == [1000 + i for i in range(k) if i % 2 == 1]
+
+
+def test_iter_messages_log_time_order_and_filters(tmp_path):
+    path = tmp_path / "o.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=64, compression=CompressionType.ZSTD)
+        w.start()
+        a = w.register_channel("formflight/f/truth/1", "msgpack", 0)
+        b = w.register_channel("formflight/f/truth/1/x", "msgpack", 0)
+        for t in (30, 10, 20, 10):
+            w.add_message(a, log_time=t, data=b"a%d" % t, publish_time=0)
+        w.add_message(b, log_time=15, data=b"b", publish_time=0)
+        w.finish()
+    assert [t for _k, t, _d in iter_messages(path)] == [10, 10, 15, 20, 30]
+    assert [k for k, _t, _d in iter_messages(path, topic_glob="formflight/f/truth/*")] == [
+        "formflight/f/truth/1"] * 4
+    assert [d for _k, _t, d in iter_messages(path, topics=["formflight/f/truth/1/x"])] == [b"b"]
+    assert list(iter_messages(path, topics=["nope"])) == []
+    assert time_span(path) == (10, 30)
+    # The same answers from the unfinished (streamed) path: cut the summary off.
+    raw = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(raw[: len(raw) - 40])
+    assert list(iter_messages(cut)) == list(iter_messages(path))
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert list(iter_messages(empty)) == [] and channel_counts(empty) == {}
+    with pytest.raises(ValueError):
+        time_span(empty)
+
+
+def test_topic_matches():
+    assert topic_matches("formflight/f/truth/*", "formflight/f/truth/1")
+    assert not topic_matches("formflight/f/truth/*", "formflight/f/truth/1/x")
+    assert topic_matches("formflight/**", "formflight/f/rx/2/plan/1")
+    assert topic_matches("formflight/f/**", "formflight/f")
+    assert topic_matches("formflight/*/rx/*/plan/*", "formflight/f/rx/2/plan/1")
+    assert topic_matches("**/plan/*", "formflight/f/rx/2/plan/1")
+    assert not topic_matches("formflight/g/**", "formflight/f/clock")
+    assert topic_matches("formflight/f/clock", "formflight/f/clock")
+    assert not topic_matches("formflight/f/clock", "formflight/f/clocks")
