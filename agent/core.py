@@ -91,7 +91,9 @@ class AgentCore:
         self.failure = next((f for f in s.failure if f.robot == robot_id and f.kind == "silent"), None)
         self.failed = False
         kf = np.asarray(s.leader.keyframes, dtype=float)
-        self.start_point = kf[0] + s.shape_vector(robot_id)
+        # Where the FSM brings the robot before tracking: its place in the shape, plus an optional
+        # deliberate error (the paper's "large initial error" runs, Sect. 5.3).
+        self.start_point = kf[0] + s.shape_vector(robot_id) + np.asarray(self.robot.initial_error, float)
         self.start_point[3] = wrap_angle(self.start_point[3])
         if self.is_leader:
             opts = MinSnapOptions(free_end_derivatives=s.leader.free_end_derivatives,

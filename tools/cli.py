@@ -60,6 +60,12 @@ _COMMANDS = {
     "agent": (_delegate("agent.process"), "run one robot's agent process alone"),
     "record": (_delegate("tools.record"), "run the MCAP recorder alone"),
     "netem": (_delegate("netem.process"), "run the network emulator alone"),
+    "router": (_delegate("tools.router"), "run a Zenoh router, the hub of a fleet on several machines"),
+    "experiment": (_delegate("tools.experiment"), "run one of the paper's studies (speed, network, failure)"),
+    "report": (_delegate("tools.report"), "draw the paper's figures and results.md from run folders"),
+    "replay": (_delegate("tools.replay"), "republish a recorded run on Zenoh with its timing"),
+    "inspect": (_delegate("tools.inspect_run"), "channels, counts, rates and time span of a run"),
+    "certs": (_delegate("tools.certs"), "make a fleet CA and one certificate per process"),
     "bench": (_bench, "print speed figures (min snap, SE(3), world step, lockstep RTF)"),
 }
 

@@ -95,6 +95,7 @@ class RobotConfig:
     start: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     vehicle: VehicleTable = field(default_factory=VehicleTable)  # overrides for world *and* agent model
     world_vehicle: VehicleTable = field(default_factory=VehicleTable)  # world only: model mismatch
+    initial_error: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # offset of the goto target
 
     def _check(self, p: str) -> None:
         if self.id < 1:
