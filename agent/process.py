@@ -69,6 +69,7 @@ class _Agent:
         self.netem_t = -1
         self.now_ns = 0
         self.pending: dict[int, StateEstimate | None] = {}
+        self.plans_in: list[Plan] = []  # received, not yet handed to the core
         self.cmd_seq = 0
         self.stop = threading.Event()
 
@@ -88,7 +89,7 @@ class _Agent:
                 self.pending.setdefault(msg.t_ns, None)
         elif isinstance(msg, Plan):
             if msg.id != self.id:
-                self.core.on_plan(msg.id, msg.to_polynomial(), self.now_ns)
+                self.plans_in.append(msg)
         elif isinstance(msg, Command):
             self.done_marker[msg.id] = max(self.done_marker.get(msg.id, -1), msg.t_ns)
         elif isinstance(msg, Clock) and pk.kind == "ack":
@@ -108,8 +109,21 @@ class _Agent:
             live = [j for j in self.neighbour_ids if f"agent/{j}" in self.alive]
         return all(self.done_marker.get(j, -1) >= prev for j in live)
 
+    def _feed_plans(self, t_ns: int) -> None:
+        """Hand the core the plans it may use at tick t_ns. In lockstep that is exactly those sent
+        before t_ns (a faster neighbour's plan of this very tick waits for the next one), stamped
+        with their send time — so what a robot knows at a tick never depends on process timing."""
+        keep = []
+        for m in self.plans_in:
+            if self.lockstep and m.t_ns >= t_ns:
+                keep.append(m)
+            else:
+                self.core.on_plan(m.id, m.to_polynomial(), m.t_ns if self.lockstep else self.now_ns)
+        self.plans_in = keep
+
     def _run_tick(self, t_ns: int, est: StateEstimate | None) -> None:
         self.now_ns = t_ns
+        self._feed_plans(t_ns)
         out = self.core.tick(t_ns, est)
         if out.plan is not None:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,

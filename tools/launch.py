@@ -192,7 +192,9 @@ def launch(cfg: LaunchConfig) -> int:
                     if status:
                         _report_death(world)
                     break
-                dead = [p for p in procs if p is not world and not p.expected_exit and p.popen.poll() is not None]
+                # An agent exits 0 once it has answered the last tick, possibly just before the world
+                # does; only a non-zero exit (a crash, a refused start) is a death.
+                dead = [p for p in procs if p is not world and not p.expected_exit and p.popen.poll() not in (None, 0)]
                 if dead:
                     for p in dead:
                         _report_death(p)

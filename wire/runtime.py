@@ -79,7 +79,8 @@ class EventSink:
         self.source, self.log = source, log
 
     def emit(self, t_ns: int, kind: str, **details: Any) -> None:
-        self.log.info("event %s %s", kind, details)
+        text = repr(details)
+        self.log.info("event %s %s", kind, text if len(text) <= 300 else text[:300] + " ...")
         if self._pub is not None:
             self._pub.put(Event(t_ns=t_ns, kind=kind, source=self.source, details=details).to_bytes())
 

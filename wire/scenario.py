@@ -115,7 +115,7 @@ class LeaderConfig:
     free_end_derivatives: bool = False
     max_speed_mps: float | None = None
     max_accel_mps2: float | None = None
-    rebroadcast_hz: float = 2.0
+    rebroadcast_hz: float = 10.0
 
     def _check(self, p: str) -> None:
         if len(self.keyframes) < 2:
@@ -140,7 +140,7 @@ class FormationConfig:
     graph: Mapping[str, tuple[int, ...]] = field(default_factory=dict)  # who hears whom; all-to-all if empty
     horizon_s: float = 1.5
     replan_hz: float = 20.0
-    failure_timeout_s: float = 0.5
+    failure_timeout_s: float = 1.0
     kappa: tuple[float, ...] = ()  # empty: the planner's defaults
     degree: int = 7
     listen: str = "auto"  # "auto": rx/<me>/plan/* when [netem] exists, else plan/*; or "netem" / "direct"
