@@ -167,14 +167,22 @@ class AgentCore:
         if f is None or self.failed or t_ns < int(round(f.t_s * _NS)):
             return
         self.failed, self.transmitting = True, False
-        park = np.array(f.park if f.park is not None else (p[0], p[1] + 2.0, p[2]), dtype=float)
+        park = np.array(f.park if f.park is not None else self._default_park(t_ns, p), dtype=float)
         target = np.array([*park, yaw])
         cur = np.array([*p, yaw])
         if self.last_plan is not None:
             cur = self.last_plan.evaluate(t_ns)
         self.last_plan = smooth_transfer(t_ns, 3.0, cur, target)
         self.fsm.command_hover(t_ns, "failure: silent, parking", hold_s=math.inf, plan=self.last_plan)
-        out.events.append(("failure", {"kind": "silent", "park": park.tolist()}))
+        out.events.append(("failure", {"failure": "silent", "park": park.tolist()}))
+
+    def _default_park(self, t_ns: int, p: np.ndarray) -> np.ndarray:
+        """2 m further out from the leader, horizontally, at the same altitude: out of the formation."""
+        lead = None if self.is_leader else self.neighbours.plans.get(self.s.leader_id)
+        away = p[:2] - (lead.evaluate(t_ns)[:2] if lead is not None else np.zeros(2))
+        n = float(np.linalg.norm(away))
+        away = away / n if n > 1e-6 else np.array([0.0, 1.0])
+        return np.array([p[0] + 2.0 * away[0], p[1] + 2.0 * away[1], p[2]])
 
     def _follower(self, t_ns: int, out: TickOutput) -> None:
         for ev in self.neighbours.update(t_ns):

@@ -19,6 +19,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from agent.core import AgentCore, StateEstimate
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, Plan, State, Status
@@ -70,6 +72,7 @@ class _Agent:
         self.now_ns = 0
         self.pending: dict[int, StateEstimate | None] = {}
         self.plans_in: list[Plan] = []  # received, not yet handed to the core
+        self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
         self.stop = threading.Event()
 
@@ -118,6 +121,7 @@ class _Agent:
             if self.lockstep and m.t_ns >= t_ns:
                 keep.append(m)
             else:
+                self.plan_ages_ms.append((t_ns - m.t_ns) * 1e-6)
                 self.core.on_plan(m.id, m.to_polynomial(), m.t_ns if self.lockstep else self.now_ns)
         self.plans_in = keep
 
@@ -174,8 +178,11 @@ class _Agent:
             if t_ns >= end_ns:
                 break
         us = self.core.solve_times_us()
+        ages = np.asarray(self.plan_ages_ms) if self.plan_ages_ms else np.zeros(1)
         self.events.emit(self.now_ns, "agent_end", solve_us=us[-2000:], dropped=dict(self.rejects.counts),
-                         phase=self.core.fsm.phase.value)
+                         phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
+                         plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
+                                      "max": float(ages.max())})
         time.sleep(0.2)
         return 0
 

@@ -147,6 +147,10 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
 def _rot_to_quat_single(R: np.ndarray) -> np.ndarray:
     """Shepperd's method on one matrix, with plain floats."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    return np.array(_rot_to_quat_f(r00, r01, r02, r10, r11, r12, r20, r21, r22))
+
+
+def _rot_to_quat_f(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> list[float]:
     tr = r00 + r11 + r22
     k = max(range(4), key=(tr, r00, r11, r22).__getitem__)
     if k == 0:
@@ -161,9 +165,11 @@ def _rot_to_quat_single(R: np.ndarray) -> np.ndarray:
     else:
         b = math.sqrt(max(1 + 2 * r22 - tr, _EPS))
         q = (0.5 * (r10 - r01) / b, 0.5 * (r02 + r20) / b, 0.5 * (r12 + r21) / b, 0.5 * b)
-    out = np.array(q)
-    out /= math.sqrt(float(out @ out))
-    return -out if out[0] < 0.0 else out
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return [w / n, x / n, y / n, z / n]
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -292,18 +298,63 @@ class AttitudeCommand:
 # ----------------------------------------------------------------------------- the loop
 
 
+def _floats3(x) -> list[float]:
+    return x.tolist() if isinstance(x, np.ndarray) else [float(c) for c in x]
+
+
+# The loop runs in plain floats: on 3-vectors a numpy call costs ~1 µs of overhead for a few flops,
+# and the public helpers below share these float cores, so they and the controller cannot drift apart.
+
+
+def _limit_tilt_f(f0: float, f1: float, f2: float, cos_max: float, sin_max: float):
+    n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    if n > _EPS and f2 >= n * cos_max:
+        return (f0 / n, f1 / n, f2 / n), False
+    h = math.hypot(f0, f1)
+    if h <= _EPS * max(n, 1.0):
+        return (0.0, 0.0, 1.0), True
+    return (sin_max * f0 / h, sin_max * f1 / h, cos_max), True
+
+
+def _desired_rotation_f(r3, yaw: float):
+    """Columns (r1, r2, r3) of R_d, as float triples."""
+    a0, a1, a2 = r3
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    u0, u1, u2 = -a2 * sy, a2 * cy, a0 * sy - a1 * cy  # r3 × x_c, x_c = [cos ψ, sin ψ, 0]
+    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    if nu < 1e-6:
+        yr = -sy * a0 + cy * a1  # y_c · r3
+        u0, u1, u2 = -sy - yr * a0, cy - yr * a1, -yr * a2
+        nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    b0, b1, b2 = u0 / nu, u1 / nu, u2 / nu
+    return (b1 * a2 - b2 * a1, b2 * a0 - b0 * a2, b0 * a1 - b1 * a0), (b0, b1, b2), (a0, a1, a2)
+
+
+def _body_rate_f(r1, r2, r3, force_norm_n, j, yaw, yaw_rate, mass_kg, use_jerk) -> list[float]:
+    if use_jerk and force_norm_n > _EPS:
+        j0, j1, j2 = j
+        s = r3[0] * j0 + r3[1] * j1 + r3[2] * j2
+        k = mass_kg / force_norm_n
+        h0, h1, h2 = k * (j0 - s * r3[0]), k * (j1 - s * r3[1]), k * (j2 - s * r3[2])
+    else:
+        h0 = h1 = h2 = 0.0
+    w1 = -(h0 * r2[0] + h1 * r2[1] + h2 * r2[2])
+    w2 = h0 * r1[0] + h1 * r1[1] + h2 * r1[2]
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    den = cy * r1[0] + sy * r1[1]  # x_c · r1 = ‖r3 × x_c‖ > 0 while r3 is not horizontal
+    if den > 1e-6:
+        w3 = (yaw_rate * (-sy * r2[0] + cy * r2[1]) + (cy * r3[0] + sy * r3[1]) * w1) / den
+    else:
+        w3 = 0.0
+    return [w1, w2, w3]
+
+
 def limit_tilt(F: np.ndarray, max_tilt_rad: float) -> tuple[np.ndarray, bool]:
     """r3 = F/‖F‖, tilted no further than ``max_tilt_rad`` from e3 (same azimuth); also whether it was
     limited. A force with no upward or horizontal part (free fall asked for) gives r3 = e3."""
-    F = np.asarray(F, dtype=float)
-    n = math.sqrt(float(F @ F))
-    if n > _EPS and F[2] >= n * math.cos(max_tilt_rad):
-        return F / n, False
-    h = math.hypot(F[0], F[1])
-    if h <= _EPS * max(n, 1.0):
-        return _E3.copy(), True
-    s, c = math.sin(max_tilt_rad), math.cos(max_tilt_rad)
-    return np.array([s * F[0] / h, s * F[1] / h, c]), True
+    f0, f1, f2 = _floats3(np.asarray(F, dtype=float))
+    r3, limited = _limit_tilt_f(f0, f1, f2, math.cos(max_tilt_rad), math.sin(max_tilt_rad))
+    return np.array(r3), limited
 
 
 def desired_rotation(r3: np.ndarray, yaw: float) -> np.ndarray:
@@ -311,18 +362,7 @@ def desired_rotation(r3: np.ndarray, yaw: float) -> np.ndarray:
 
     Degenerate only when r3 ∥ x_c (r3 horizontal); then r2 is taken along y_c projected normal to r3.
     """
-    r3 = np.asarray(r3, dtype=float)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    x_c = np.array([cy, sy, 0.0])
-    u = _cross(r3, x_c)
-    nu = math.sqrt(float(u @ u))
-    if nu < 1e-6:
-        y_c = np.array([-sy, cy, 0.0])
-        u = y_c - (y_c @ r3) * r3
-        nu = float(np.linalg.norm(u))
-    r2 = u / nu
-    r1 = _cross(r2, r3)
-    return np.array([r1, r2, r3]).T
+    return np.array(_desired_rotation_f(_floats3(np.asarray(r3, dtype=float)), float(yaw))).T
 
 
 def desired_body_rate(
@@ -339,20 +379,9 @@ def desired_body_rate(
     ``force_norm_n`` is ‖F_des‖; ``use_jerk=False`` drops the jerk feed-forward (h_Ω = 0), used while
     the tilt limit is active (the limited r3 does not follow F_des).
     """
-    r1, r2, r3 = R_d[:, 0], R_d[:, 1], R_d[:, 2]
-    if use_jerk and force_norm_n > _EPS:
-        j = np.asarray(jerk, dtype=float)
-        h = (mass_kg / force_norm_n) * (j - (r3 @ j) * r3)
-    else:
-        h = np.zeros(3)
-    w1 = -(h @ r2)
-    w2 = h @ r1
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    x_c = np.array([cy, sy, 0.0])
-    y_c = np.array([-sy, cy, 0.0])
-    den = float(x_c @ r1)  # = ‖r3 × x_c‖ > 0 while r3 is not horizontal
-    w3 = (yaw_rate * (y_c @ r2) + (x_c @ r3) * w1) / den if den > 1e-6 else 0.0
-    return np.array([w1, w2, w3])
+    r1, r2, r3 = np.asarray(R_d, dtype=float).T.tolist()
+    return np.array(_body_rate_f(r1, r2, r3, float(force_norm_n), _floats3(np.asarray(jerk, dtype=float)),
+                                 float(yaw), float(yaw_rate), float(mass_kg), use_jerk))
 
 
 class SE3PositionController:
@@ -363,7 +392,11 @@ class SE3PositionController:
         self.gains = gains if gains is not None else PositionGains()
         self._k_r = np.asarray(self.gains.k_r, dtype=float)
         self._k_v = np.asarray(self.gains.k_v, dtype=float)
+        self._kr_l = [float(k) for k in self.gains.k_r]
+        self._kv_l = [float(k) for k in self.gains.k_v]
         self._m = float(params.mass_kg)
+        self._cos_max = math.cos(self.gains.max_tilt_rad)
+        self._sin_max = math.sin(self.gains.max_tilt_rad)
         self._f_max = (
             self.gains.thrust_max_n if self.gains.thrust_max_n is not None else 4.0 * params.thrust_max_n
         )
@@ -376,17 +409,29 @@ class SE3PositionController:
         """Thrust, desired attitude and body rate from the state (p m, v m/s, q [w,x,y,z] world-from-body,
         w body rad/s — unused by the position loop) and the flat reference."""
         m = self._m
-        e_r = np.asarray(p, dtype=float) - ref.position
-        e_v = np.asarray(v, dtype=float) - ref.velocity
-        F = -self._k_r * e_r - self._k_v * e_v + m * GRAVITY_MPS2 * _E3 + m * ref.acceleration
-        r3, limited = limit_tilt(F, self.gains.max_tilt_rad)
-        R_d = desired_rotation(r3, ref.yaw)
-        R = quat_to_rot(q)
+        (kr0, kr1, kr2), (kv0, kv1, kv2) = self._kr_l, self._kv_l
+        p0, p1, p2 = _floats3(p)
+        v0, v1, v2 = _floats3(v)
+        rp0, rp1, rp2 = _floats3(ref.position)
+        rv0, rv1, rv2 = _floats3(ref.velocity)
+        a0, a1, a2 = _floats3(ref.acceleration)
+        # F_des = −k_r e_r − k_v e_v + m g e3 + m r̈_d (eq. 2)
+        F0 = -kr0 * (p0 - rp0) - kv0 * (v0 - rv0) + m * a0
+        F1 = -kr1 * (p1 - rp1) - kv1 * (v1 - rv1) + m * a1
+        F2 = -kr2 * (p2 - rp2) - kv2 * (v2 - rv2) + m * GRAVITY_MPS2 + m * a2
+        r3, limited = _limit_tilt_f(F0, F1, F2, self._cos_max, self._sin_max)
+        yaw = float(ref.yaw)
+        r1, r2, r3 = _desired_rotation_f(r3, yaw)
         # f = F_des · R e3 with the *measured* attitude (eq. 2), within the actuator range.
-        f = min(max(float(F @ R[:, 2]), self.gains.thrust_min_n), self._f_max)
-        w_d = desired_body_rate(
-            R_d, math.sqrt(float(F @ F)), ref.jerk, ref.yaw, ref.yaw_rate, m, use_jerk=not limited
-        )
-        self.last_force_n = F
+        qw, qx, qy, qz = _floats3(q) if isinstance(q, np.ndarray) else (float(c) for c in q)
+        nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw, qx, qy, qz = qw / nq, qx / nq, qy / nq, qz / nq
+        # R e3 (third column of quat_to_rot(q))
+        f = F0 * (2 * (qx * qz + qw * qy)) + F1 * (2 * (qy * qz - qw * qx)) + F2 * (1 - 2 * (qx * qx + qy * qy))
+        f = min(max(f, self.gains.thrust_min_n), self._f_max)
+        w_d = _body_rate_f(r1, r2, r3, math.sqrt(F0 * F0 + F1 * F1 + F2 * F2), _floats3(ref.jerk), yaw,
+                           float(ref.yaw_rate), m, not limited)
+        self.last_force_n = np.array([F0, F1, F2])
         self.tilt_limited = limited
-        return AttitudeCommand(thrust_n=f, q_d=rot_to_quat(R_d), w_d=w_d)
+        q_d = _rot_to_quat_f(r1[0], r2[0], r3[0], r1[1], r2[1], r3[1], r1[2], r2[2], r3[2])
+        return AttitudeCommand(thrust_n=f, q_d=np.array(q_d), w_d=np.array(w_d))

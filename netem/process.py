@@ -52,6 +52,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import zenoh
 
 from netem.link import LinkModel, NetemConfig, config_from_mapping, link_params_from_mapping
 from wire.keys import Keys, parse_key
@@ -218,10 +219,16 @@ class _Netem:
         subs = [self.keys.clock, self.keys.prefix + "/plan/*", self.keys.netem_config]
         if self.lockstep:
             subs += [self.keys.prefix + "/cmd/*", self.keys.prefix + "/ack/agent/*"]
-        self.subs = [session.declare_subscriber(k, self.inbox.callback) for k in subs]
-        self.pub_rx = {(j, i): session.declare_publisher(self.keys.rx_plan(j, i))
+        # The callback runs on Zenoh's network thread (indirect=False): with the default, every
+        # subscriber has its own Python thread, and the inbox would see plan/<i> and cmd/<i> out of
+        # the order they came in on the link — breaking the barrier of step 1.
+        handler = zenoh.handlers.Callback(self.inbox.callback, indirect=False)
+        self.subs = [session.declare_subscriber(k, handler) for k in subs]
+        # BLOCK, not the default DROP: a delivery must never vanish in a full send queue.
+        block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub_rx = {(j, i): session.declare_publisher(self.keys.rx_plan(j, i), **block)
                        for i in self.ids for j in self.ids if i != j}
-        self.pub_ack = session.declare_publisher(self.keys.ack("netem"))
+        self.pub_ack = session.declare_publisher(self.keys.ack("netem"), **block)
         self._lock = threading.Lock()
         self.alive: set[int] = set()
         self.gone: set[int] = set()  # seen dying, or never came within a barrier timeout

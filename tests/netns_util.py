@@ -109,7 +109,8 @@ class NetnsLab:
         code = ("import socket,sys\ns=socket.socket(); s.settimeout(3)\n"
                 f"try: s.connect(('{self.hosts[dst]}', 9))\n"
                 "except ConnectionRefusedError: sys.exit(0)\nexcept OSError: sys.exit(1)\nsys.exit(0)")
-        return subprocess.run(self.cmd(src, sys.executable, "-c", code), capture_output=True, timeout=20).returncode == 0
+        r = subprocess.run(self.cmd(src, sys.executable, "-c", code), capture_output=True, timeout=20)
+        return r.returncode == 0
 
     def _kill_inside(self, ns: str) -> None:
         r = _ip("netns", "pids", ns, check=False)
@@ -165,15 +166,16 @@ class Probe:
 
 
 def _probe_main(argv: list[str]) -> int:
-    """``probe --fleet F --connect EP``: print ``{"k": "clock", "t": s}`` every 0.1 s of fleet time, and
-    every event as ``{"k": "event", ...}``, one JSON object a line, flushed."""
+    """``probe --fleet F --connect EP``: print ``{"k": "clock", "t": s}`` every 0.1 s of fleet time, every
+    event as ``{"k": "event", ...}`` and every liveliness change as ``{"k": "alive", "name", "alive",
+    "wall"}`` (wall = time.time()), one JSON object a line, flushed."""
     import argparse
     import threading
 
     sys.path.insert(0, str(ROOT))
     from wire.keys import Keys
     from wire.messages import Clock, Event
-    from wire.transport import Endpoints, open_session
+    from wire.transport import Endpoints, open_session, watch_alive
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--fleet", required=True)
@@ -206,14 +208,73 @@ def _probe_main(argv: list[str]) -> int:
     with open_session(Endpoints(connect=(a.connect,), mode="client")) as session:
         subs = [session.declare_subscriber(keys.clock, on_clock),
                 session.declare_subscriber(keys.prefix + "/event/**", on_event)]
+        watch = watch_alive(session, a.fleet, lambda name, alive: out({"k": "alive", "name": name, "alive": alive,
+                                                                         "wall": time.time()}))
         out({"k": "ready"})
         stop.wait()
         for s in subs:
             s.undeclare()
+        watch.undeclare()
+    return 0
+
+
+def _latency_main(argv: list[str]) -> int:
+    """``latency pub|sub --connect EP [--zenoh-config F] [--n N]``: plan-sized messages on ``plan/2``
+    stamped with CLOCK_MONOTONIC (one clock for every namespace of the machine); ``sub`` prints
+    ``{"k": "latency", "us": [...]}`` once it has N (or after 30 s), ``pub`` waits for ``sub``'s
+    liveliness token (``agent/3``), then sends N at 500 Hz."""
+    import argparse
+
+    sys.path.insert(0, str(ROOT))
+    from tools.router import _plan_payload
+    from wire.keys import Keys
+    from wire.transport import Endpoints, declare_alive, open_session, wait_alive
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("role", choices=["pub", "sub"])
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--zenoh-config", default=None)
+    ap.add_argument("--n", type=int, default=500)
+    a = ap.parse_args(argv)
+    key = Keys("bench").plan(2)
+    body = _plan_payload()
+    ep = Endpoints(connect=(a.connect,), mode="client", config_file=a.zenoh_config)
+    with open_session(ep) as session:
+        if a.role == "sub":
+            import threading
+
+            got: list[float] = []
+            done = threading.Event()
+
+            def on(sample) -> None:
+                data = bytes(sample.payload.to_bytes())
+                if data[:8] != b"\xff" * 8:
+                    got.append((time.monotonic_ns() - int.from_bytes(data[:8], "little")) * 1e-3)
+                    if len(got) >= a.n:
+                        done.set()
+
+            sub = session.declare_subscriber(key, on)
+            tok = declare_alive(session, "bench", "agent/3")  # a name the secure ACL lets agent-3 declare
+            done.wait(30)
+            print(json.dumps({"k": "latency", "us": got}), flush=True)
+            tok.undeclare()
+            sub.undeclare()
+        else:
+            pub = session.declare_publisher(key)
+            wait_alive(session, "bench", ["agent/3"], 30)
+            for _ in range(20):
+                pub.put(b"\xff" * 8)
+                time.sleep(0.01)
+            for _ in range(a.n):
+                pub.put(time.monotonic_ns().to_bytes(8, "little") + body)
+                time.sleep(0.002)
+            time.sleep(0.5)
     return 0
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "probe":
         raise SystemExit(_probe_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m tests.netns_util probe --fleet F --connect EP")
+    if len(sys.argv) > 1 and sys.argv[1] == "latency":
+        raise SystemExit(_latency_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m tests.netns_util probe|latency ...")

@@ -119,6 +119,10 @@ def _make_leaf(d: Path, name: str, sans: Sequence[str], days: int) -> None:
 def tls_section(cert_dir: Path, name: str) -> dict[str, Any]:
     """The ``transport/link/tls`` section of process ``name``: mutual TLS with the fleet CA."""
     d = Path(cert_dir).resolve()
+    for f in ("ca.pem", f"{name}.key", f"{name}.pem"):
+        if not (d / f).exists():  # zenoh would only say "Unable to connect"
+            raise CertsError(f"{d / f} does not exist: no certificate for process {name!r} in {d} "
+                             "(formflight certs DIR --agents N makes agent-1..N)")
     key, pem = str(d / f"{name}.key"), str(d / f"{name}.pem")
     return {"root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True, "verify_name_on_connect": True,
             "listen_private_key": key, "listen_certificate": pem,

@@ -152,13 +152,19 @@ def main(cfg: ExperimentConfig) -> int:
               f"({time.monotonic() - t_wall:.0f} s elapsed)", file=sys.stderr, flush=True)
         run_dir = cfg.out_dir / t.name
         t0 = time.monotonic()
-        status = launch(LaunchConfig(scenario_path=exp.base, out_dir=run_dir, overrides=overrides,
-                                     progress=cfg.progress, log_level=cfg.log_level))
+        error = None
+        try:
+            status = launch(LaunchConfig(scenario_path=exp.base, out_dir=run_dir, overrides=overrides,
+                                         progress=cfg.progress, log_level=cfg.log_level))
+        except (RuntimeError, TimeoutError, OSError) as e:  # one broken trial does not stop the study
+            status, error = 1, f"{type(e).__name__}: {e}"
+            print(f"formflight experiment: trial {t.name} failed to run: {error} (logs in {run_dir / 'logs'})",
+                  file=sys.stderr)
         ok = (run_dir / "run.mcap").exists()
         if not ok:
             failed.append(t.name)
         index["trials"].append({"name": t.name, "overrides": list(overrides), "status": status,
-                                "wall_s": round(time.monotonic() - t0, 2), "run_mcap": ok})
+                                "wall_s": round(time.monotonic() - t0, 2), "run_mcap": ok, "error": error})
         # Written after each trial so an interrupted study still reports what it has.
         (cfg.out_dir / "experiment.json").write_text(json.dumps(index, indent=2))
         if status == 130:

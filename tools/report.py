@@ -83,6 +83,15 @@ class Trial:
         return float((self.scen.netem or {}).get("success_prob", 1.0))
 
     @property
+    def end_ns(self) -> int:
+        """Last truth sample of the run (a run that died early ends before the track does)."""
+        return max((int(t[-1]) for t in self.run.truth_t.values() if len(t)), default=0)
+
+    @property
+    def complete(self) -> bool:
+        return self.end_ns >= self.t1_ns
+
+    @property
     def ids(self) -> list[int]:
         return [r.id for r in self.scen.vehicle_robots if r.id in self.run.truth_t]
 
@@ -348,14 +357,14 @@ def _fig5b(trials: list[Trial], highlight: Trial, path: Path, dpi: int) -> None:
         if bold:
             med = float(np.median(e))
             ax.plot([0.5], [med], "ko", ms=6, zorder=5)
-            ax.annotate(f"median {med:.2f} cm", (0.5, med), xytext=(0.55, med * 1.8 + 0.2),
-                        arrowprops={"arrowstyle": "->"})
+            ax.annotate(f"{tr.name} median {med:.2f} cm", (0.5, med), xytext=(0.08, med * 4),
+                        arrowprops={"arrowstyle": "->"}, fontsize=9)
     ax.axhline(_PAPER_MEDIAN_M * 100, color="k", ls=":", lw=1, label="paper's median 2.7 cm")
     ax.axvline(0.5, color="gray", lw=0.6)
     ax.set_xlabel("cumulative probability")
-    ax.set_ylabel("leader 3-D tracking error (cm)")
+    ax.set_ylabel("leader 3-D tracking error (cm, log)")
     ax.set_xlim(0, 1)
-    ax.set_ylim(bottom=0)
+    ax.set_yscale("log")  # trials span three decades of error
     ax.set_title("Fig. 5b: inverse CDF of the leader's tracking error")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -547,8 +556,8 @@ def _speed_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> Non
     ok = med16 <= 2 * _PAPER_MEDIAN_M
     md.claim("Leader's median 3-D tracking error (Fig. 5b)", "2.7 cm (16 s trial)",
              f"{_fmt_cm(med16)} ({t16.name}); {_fmt_cm(med_all)} over the paper's {len(paper)} trials merged",
-             ("holds" if ok else "does not hold") + (" (smaller: no aerodynamics, ideal model)" if med16 < _PAPER_MEDIAN_M
-                                                    else ""))
+             ("holds" if ok else "does not hold")
+             + (" (smaller: no aerodynamics, ideal model)" if med16 < _PAPER_MEDIAN_M else ""))
     # Followers similar to the leader.
     fol = {i: float(np.median(np.linalg.norm(np.subtract(*tracking_error(t16, i)[1:]), axis=1)))
            for i in t16.ids if i != lid}
@@ -563,15 +572,21 @@ def _speed_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> Non
                    fig_dir / "fig6_error_vs_speed_accel.png", dpi)
     md(f"![Fig. 6]({rel}fig6_error_vs_speed_accel.png)")
     md()
-    ts, ss = slopes["track_slope_per_speed"], slopes["shape_slope_per_speed"]
-    ta, sa = slopes["track_slope_per_accel"], slopes["shape_slope_per_accel"]
+    # The claim is about the speeds the formation flies: fit over the trials that do not break down
+    # (the figure shows all trials; the broken ones are where the claim cannot hold).
+    good = [s for s, r in zip(samples, rows, strict=True) if not r["broken"]] or samples
+    gs = {k: np.concatenate([s[k] for s in good]) for k in samples[0]}
+    ts, ss = _slope(gs["speed"], gs["track"]), _slope(gs["speed"], gs["shape"])
+    ta, sa = _slope(gs["accel"], gs["track"]), _slope(gs["accel"], gs["shape"])
+    n_good = len(good)
     md.claim("Tracking error grows with speed and acceleration (Fig. 6)", "increases substantially",
-             f"{ts * 100:.2f} cm per m/s; {ta * 100:.2f} cm per m/s²",
+             f"{ts * 100:.2f} cm per m/s; {ta * 100:.2f} cm per m/s² ({n_good} trials that fly)",
              "holds" if ts > 0 and ta > 0 else "does not hold")
     flat = np.isfinite(ss) and abs(ss) < 0.5 * abs(ts)
     md.claim("Shape error stays relatively constant (Fig. 6)", "flat while tracking error grows",
-             f"shape slope {ss * 100:.2f} cm per m/s vs tracking {ts * 100:.2f} (ratio {ss / ts:.2f}); "
-             f"per m/s²: {sa * 100:.2f} vs {ta * 100:.2f}",
+             f"{n_good} trials that fly: shape slope {ss * 100:.2f} cm per m/s vs tracking {ts * 100:.2f} "
+             f"(ratio {ss / ts:.2f}); per m/s²: {sa * 100:.2f} vs {ta * 100:.2f}; all trials: "
+             f"{slopes['shape_slope_per_speed'] * 100:.2f} vs {slopes['track_slope_per_speed'] * 100:.2f} cm per m/s",
              "holds" if flat else "does not hold (shape error grows at least half as fast as tracking error)")
     broken = [r for r in rows if r["broken"]]
     fine = [r for r in rows if not r["broken"]]
@@ -584,7 +599,8 @@ def _speed_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> Non
         if last is not None:
             where += f"; last good {last['trial']} ({last['vmax']:.2f} m/s, {last['amax']:.1f} m/s²)"
     else:
-        where = f"nowhere up to {rows[-1]['vmax']:.2f} m/s, {rows[-1]['amax']:.1f} m/s² (p95 ≤ {BREAKDOWN_P95_M * 100:g} cm)"
+        where = (f"nowhere up to {rows[-1]['vmax']:.2f} m/s, {rows[-1]['amax']:.1f} m/s² "
+                 f"(p95 ≤ {BREAKDOWN_P95_M * 100:g} cm)")
     fastest = max(rows, key=lambda r: r["vmax"])
     md.claim("Formation flies > 3 m/s and > 6 m/s² (Fig. 4)", "yes, in close formation",
              f"fastest trial {fastest['trial']}: {fastest['vmax']:.2f} m/s, {fastest['amax']:.1f} m/s² planned; "
@@ -703,6 +719,14 @@ def main(cfg: ReportConfig) -> int:
     rel = "" if rel == "." else rel.rstrip("/") + "/"
     md = _Md()
     for st in studies:
+        short = [t for t in st.trials if not t.complete]
+        for t in short:
+            md(f"**Trial {st.name}/{t.name} is left out: its run ends at {t.end_ns * 1e-9:.2f} s of fleet time, "
+               f"before the track ends ({t.t1_ns * 1e-9:.2f} s); see its logs/.**")
+            md()
+            md.claim(f"(trial {st.name}/{t.name})", "—", f"run ended at {t.end_ns * 1e-9:.2f} s, before the track end",
+                     "not measured")
+        st.trials = [t for t in st.trials if t.complete]
         if not st.trials:
             md(f"## {st.name}: no trial with a run.mcap\n")
             continue

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from wire.runtime import setup_logging
-from wire.transport import Endpoints, open_session
+from wire.transport import Endpoints, open_session, zenoh_config
 
 __all__ = ["RouterConfig", "bench_deploy", "cli", "main"]
 
@@ -38,14 +38,15 @@ class RouterConfig:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     log_level: str = "INFO"
+    announce: bool = True  # print "router listening on ..." (the readiness line)
 
 
-def _listening(session: Any, cfg: RouterConfig) -> str:
-    """The endpoints the router listens on, as configured (after the file and the flags)."""
-    if cfg.listen:
-        return ", ".join(cfg.listen)
+def _listening(ep: Endpoints) -> str:
+    """The endpoints the router listens on, as configured (the flags over the file)."""
+    if ep.listen:
+        return ", ".join(ep.listen)
     try:
-        eps = json.loads(session.config.get_json("listen/endpoints"))  # type: ignore[attr-defined]
+        eps = json.loads(zenoh_config(ep).get_json("listen/endpoints"))
     except Exception:
         eps = None
     if isinstance(eps, dict):  # per-mode form: {router: [...], peer: [...]}
@@ -68,7 +69,8 @@ def main(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
         print(f"formflight router: cannot start: {e}", file=sys.stderr)
         return 1
     try:
-        print(f"router listening on {_listening(session, cfg)}", flush=True)
+        if cfg.announce:
+            print(f"router listening on {_listening(ep)}", flush=True)
         log.info("router %s up%s", session.zid(), f", config {cfg.config_file}" if cfg.config_file else "")
         while not stop.wait(0.2):
             pass
@@ -174,23 +176,25 @@ def bench_deploy(n: int = 500) -> dict[str, Any]:
     stop = threading.Event()
     port = free_tcp_port()
     router = threading.Thread(target=main, args=(RouterConfig(listen=(f"tcp/127.0.0.1:{port}",),
-                                                              log_level="WARNING"), stop), daemon=True)
+                                                              log_level="WARNING", announce=False), stop), daemon=True)
     router.start()
     try:
+        _wait_listening(port)
         ep = Endpoints(connect=(f"tcp/127.0.0.1:{port}",), mode="client")
         out["tcp_router"] = _retry(lambda: measure_plan_latency(ep, ep, n))
     finally:
         stop.set()
         router.join(10)
     with tempfile.TemporaryDirectory() as d:
-        make_fleet_certs(CertsConfig(out_dir=Path(d), agents=2))
+        make_fleet_certs(CertsConfig(out_dir=Path(d), agents=3))
         port = free_tcp_port()
         rcfg = write_zenoh_config(Path(d), "router", mode="router", listen=(f"tls/127.0.0.1:{port}",))
         stop = threading.Event()
         router = threading.Thread(target=main, args=(RouterConfig(listen=(), config_file=str(rcfg),
-                                                                  log_level="WARNING"), stop), daemon=True)
+                                                                  log_level="WARNING", announce=False), stop), daemon=True)
         router.start()
         try:
+            _wait_listening(port)
             pub = Endpoints(mode="client", config_file=str(write_zenoh_config(
                 Path(d), "agent-2", connect=(f"tls/localhost:{port}",))))
             sub = Endpoints(mode="client", config_file=str(write_zenoh_config(
@@ -200,6 +204,18 @@ def bench_deploy(n: int = 500) -> dict[str, Any]:
             stop.set()
             router.join(10)
     return out
+
+
+def _wait_listening(port: int, timeout_s: float = 10.0) -> None:
+    import socket
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.02)
+    raise TimeoutError(f"router did not listen on port {port} within {timeout_s} s")
 
 
 def _retry(fn, tries: int = 3):

@@ -2,9 +2,14 @@
 
 The process shell owns the clock messages and Zenoh; it calls :class:`WorldCore` to apply commands,
 advance time and read truth and mocap samples. Each physics step: the firmware reads the truth
-attitude R (from the free joint's quaternion), body rates Ω (the free joint's qvel[3:6], which
-MuJoCo expresses in the body frame) and world velocity (qvel[0:3]), writes the lagged rotor thrusts
-to ``data.ctrl``, MuJoCo advances 1 ms, and the new pose is recorded for the mocap emulator.
+attitude R, body rates Ω (the free joint's qvel[3:6], which MuJoCo expresses in the body frame) and
+world velocity (qvel[0:3]), writes the lagged rotor thrusts to ``data.ctrl``, MuJoCo advances 1 ms,
+and the new pose is recorded for the mocap emulator.
+
+The step is split as MuJoCo's ``mj_step1`` (kinematics and collision of the current state) →
+firmware → ``mj_step2`` (actuation, dynamics, integration), which is exactly ``mj_step`` with the
+control set in between; R is then ``data.xmat`` of the current state (MuJoCo's own rotation matrix
+of the normalised free-joint quaternion), so no quaternion conversion is done per step.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import mujoco
 import numpy as np
 
 from wire.vehicle import VehicleParams
-from world.firmware import Firmware, FirmwareConfig, FirmwareGains, quat_to_rotmat
+from world.firmware import Firmware, FirmwareConfig, FirmwareGains
 from world.mocap import MocapConfig, MocapEmulator
 from world.model import REST_HEIGHT_M, TIMESTEP_S, build_mjcf
 
@@ -76,6 +81,19 @@ class WorldCore:
                for i in range(n) for k in range(4)]
         if act != list(range(4 * n)):
             raise RuntimeError("actuators are not ordered vehicle-major")
+        bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"quad{i + 1}") for i in range(n)]
+        if bodies != list(range(1, n + 1)):
+            raise RuntimeError("vehicle bodies are not bodies 1..N")
+        # More views, made once: the per-step code then does no slicing.
+        self._xmat = self.data.xmat[1:n + 1].reshape(n, 3, 3)
+        self._omega = self._qvel[:, 3:6]
+        self._vel = self._qvel[:, 0:3]
+        self._z = self._qpos[:, 2]
+        if not all(np.shares_memory(a, b) for a, b in ((self._xmat, self.data.xmat), (self._omega, self.data.qvel),
+                                                        (self._z, self.data.qpos))):
+            raise RuntimeError("MuJoCo state arrays are not viewable in place")
+        self._geom_vehicle_l = self._geom_vehicle.tolist()
+        self._ground_hits: tuple[int, ...] = ()
 
         # The firmware is part of the vehicle: it knows the vehicle's own (world) parameters, and its
         # motor lag and saturation are the real rotors'.
@@ -95,7 +113,7 @@ class WorldCore:
         self._contact_pairs: set[tuple[int, int]] = set()
         self._collisions_seen: set[tuple[int, int]] = set()
         self._scan_contacts()
-        self.mocap.record(self._t_ns, self._qpos[:, 0:3], self._qpos[:, 3:7])
+        self.mocap.record_qpos(self._t_ns, self._qpos)
 
     # ------------------------------------------------------------------ time and commands
     @property
@@ -132,7 +150,7 @@ class WorldCore:
             self._qvel[idx, 3:6] = np.asarray(w, dtype=float)
         mujoco.mj_forward(self.model, self.data)
         self._scan_contacts()
-        self.mocap.record(self._t_ns, self._qpos[:, 0:3], self._qpos[:, 3:7])
+        self.mocap.record_qpos(self._t_ns, self._qpos)
 
     # ------------------------------------------------------------------ stepping
     def _scan_contacts(self) -> None:
@@ -142,40 +160,51 @@ class WorldCore:
             if self._any_ground:
                 self._ground_contact[:] = False
                 self._any_ground = False
+                self._ground_hits = ()
             if self._contact_pairs:
                 self._contact_pairs = set()
             return
-        self._ground_contact[:] = False
-        self._contact_pairs = set()
-        g = self.data.contact.geom[:ncon]
-        veh = self._geom_vehicle[g]  # (ncon, 2), −1 for the floor
-        floor = g == self._floor
-        hit = np.concatenate([veh[floor[:, 1], 0], veh[floor[:, 0], 1]])
-        self._ground_contact[hit[hit >= 0]] = True
-        self._any_ground = bool(hit.size)
-        both = (veh[:, 0] >= 0) & (veh[:, 1] >= 0)
-        if np.any(both):
-            pairs = np.sort(veh[both], axis=1) + 1
-            self._contact_pairs = {(int(a), int(b)) for a, b in pairs}
-            self._collisions_seen |= self._contact_pairs
+        # A handful of contacts (vehicles resting on the floor) is cheaper to walk in Python.
+        gv, floor = self._geom_vehicle_l, self._floor
+        hits: list[int] = []
+        pairs: set[tuple[int, int]] = set()
+        for g1, g2 in self.data.contact.geom[:ncon].tolist():
+            if g1 == floor or g2 == floor:
+                v = gv[g2] if g1 == floor else gv[g1]
+                if v >= 0:
+                    hits.append(v)
+            else:
+                a, b = gv[g1], gv[g2]
+                if a >= 0 and b >= 0:
+                    pairs.add((a + 1, b + 1) if a < b else (b + 1, a + 1))
+        key = tuple(sorted(set(hits)))
+        if key != self._ground_hits:
+            self._ground_contact[:] = False
+            self._ground_contact[list(key)] = True
+            self._ground_hits = key
+        self._any_ground = bool(key)
+        self._contact_pairs = pairs
+        if pairs:
+            self._collisions_seen |= pairs
 
     def step(self, n_steps: int = 1) -> None:
         """Advance physics and firmware ``n_steps`` × 1 ms."""
-        m, d, fw = self.model, self.data, self.firmware
-        qpos, qvel = self._qpos, self._qvel
+        m, d, fw, mocap = self.model, self.data, self.firmware, self.mocap
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        xmat, omega, vel, z, ctrl, qpos = self._xmat, self._omega, self._vel, self._z, self._ctrl, self._qpos
         z_ground = REST_HEIGHT_M + GROUND_Z_MARGIN_M
+        dt_ns = self.dt_ns
         for _ in range(int(n_steps)):
-            R = quat_to_rotmat(qpos[:, 3:7])
-            on_ground = self._ground_contact | (qpos[:, 2] < z_ground)
-            self._ctrl[:] = fw.update(self._t_ns, R, qvel[:, 3:6], qvel[:, 0:3], on_ground)
-            mujoco.mj_step(m, d)
-            self._t_ns += self.dt_ns
-            # d.contact now describes the state mj_step started from (1 ms old): close enough.
+            step1(m, d)  # xmat (and contacts) of the current state
+            ctrl[:] = fw.update(self._t_ns, xmat, omega, vel, self._ground_contact | (z < z_ground))
+            step2(m, d)
+            self._t_ns += dt_ns
+            # d.contact still describes the state this step started from (1 ms old): close enough.
             self._scan_contacts()
             if self._any_ground:
                 self.ground_contact_count += self._ground_contact
                 self.last_ground_contact_ns[self._ground_contact] = self._t_ns
-            self.mocap.record(self._t_ns, qpos[:, 0:3], qpos[:, 3:7])
+            mocap.record_qpos(self._t_ns, qpos)
 
     # ------------------------------------------------------------------ readouts
     def truth(self) -> dict[str, np.ndarray]:

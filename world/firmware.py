@@ -24,6 +24,7 @@ command has ever arrived the motors are off.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -40,6 +41,7 @@ __all__ = [
     "MODE_ROTOR",
     "quat_to_rotmat",
     "attitude_errors",
+    "SCALAR_MAX_N",
 ]
 
 MODE_NONE = 0
@@ -159,11 +161,21 @@ _any = np.logical_or.reduce
 _CYC2 = np.array([2, 0, 1])
 
 
+# Fleets up to this size run the firmware as plain Python floats, one vehicle at a time: at N = 1 a
+# numpy call (~0.5–1 µs of overhead on a 3-vector) costs more than the arithmetic it performs, and the
+# whole tick is ~150 float operations. Larger fleets run the batched numpy path; both compute the same
+# expressions in the same order (tests/test_world.py checks they agree to 1e-12).
+SCALAR_MAX_N = 4
+
+
 class Firmware:
     """Attitude loop, mixing, saturation, motor lag and failsafe of N vehicles, vectorised.
 
     ``params`` are the vehicles' own parameters as the firmware knows them (inertia for eq. 2,
     arm length and yaw coefficient for mixing, f_max, τ, mass for the failsafe's hover thrust).
+    ``vectorise`` picks the implementation (None: scalar Python for N ≤ ``SCALAR_MAX_N``, numpy
+    batches beyond); the results are the same. Commands go through the ``set_*``/``kill`` methods
+    (the command arrays are public for reading; the update caches what it derives from them).
     """
 
     def __init__(
@@ -172,6 +184,8 @@ class Firmware:
         gains: FirmwareGains | None = None,
         config: FirmwareConfig | None = None,
         cmd_timeout_s: float | None = None,
+        *,
+        vectorise: bool | None = None,
     ) -> None:
         if len(params) == 0:
             raise ValueError("need at least one vehicle")
@@ -182,6 +196,7 @@ class Firmware:
         self.config = cfg
         n = len(params)
         self.n = n
+        self.vectorised = bool(n > SCALAR_MAX_N if vectorise is None else vectorise)
         self.mass_kg = np.array([p.mass_kg for p in params], dtype=float)
         self.J = np.array([p.inertia_kgm2 for p in params], dtype=float)  # diagonal, (N, 3)
         self.f_max = np.array([p.thrust_max_n for p in params], dtype=float)
@@ -216,6 +231,25 @@ class Firmware:
         self._timeout_ns = int(round(cfg.cmd_timeout_s * 1e9))
         self._nominal_dt_ns = int(round(cfg.nominal_dt_s * 1e9))
         self._nominal_decay = np.exp(-cfg.nominal_dt_s / self.tau_s)[:, None]
+        self._nominal_gain = 1.0 - self._nominal_decay
+        self._no_stale = np.zeros(n, dtype=bool)
+        # Per-vehicle Python floats for the scalar path.
+        self._consts = [
+            (
+                *self.J[i].tolist(), *self.k_R[i].tolist(), *self.k_Omega[i].tolist(),
+                tuple(map(tuple, self._A_rp[i].tolist())), tuple(self._A_f[i].tolist()),
+                tuple(self._col[i].tolist()), tuple(self._inv_col[i].tolist()), tuple(self._f_neg[i].tolist()),
+                tuple(self._yaw_span[i].tolist()), float(self.f_max[i]), float(self.mass_kg[i]),
+            )
+            for i in range(n)
+        ]
+        self._tau_l = self.tau_s.tolist()
+        self._nominal_l = [(float(d), float(g)) for d, g in zip(self._nominal_decay[:, 0], self._nominal_gain[:, 0],
+                                                                  strict=True)]
+        self._landed_l = [False] * n
+        self._stale_l = [False] * n
+        self._dirty = True
+        self._refresh()
 
     # ------------------------------------------------------------------ commands
     @property
@@ -225,17 +259,23 @@ class Firmware:
 
     def set_attitude_command(self, idx: int, thrust_n: float, q_d, w_d, t_ns: int) -> None:
         """Attitude-mode command for vehicle ``idx`` (0-based) arrived at fleet time ``t_ns``."""
-        q = np.asarray(q_d, dtype=float).reshape(4)
-        w = np.asarray(w_d, dtype=float).reshape(3)
+        if isinstance(q_d, np.ndarray) or isinstance(w_d, np.ndarray):
+            q_d = np.asarray(q_d, dtype=float).reshape(4).tolist()
+            w_d = np.asarray(w_d, dtype=float).reshape(3).tolist()
+        if len(q_d) != 4 or len(w_d) != 3:
+            raise ValueError("attitude command needs q_d of 4 and w_d of 3 components")
+        w, x, y, z = (float(c) for c in q_d)
+        w_d = [float(c) for c in w_d]
         f = float(thrust_n)
-        nq = float(np.linalg.norm(q))
-        if not (np.isfinite(f) and np.all(np.isfinite(q)) and np.all(np.isfinite(w)) and nq > 1e-9):
+        nq = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (math.isfinite(f) and math.isfinite(nq) and all(map(math.isfinite, w_d)) and nq > 1e-9):
             raise ValueError("attitude command must be finite with a nonzero quaternion")
         self.cmd_thrust_n[idx] = f
-        self.cmd_R_d[idx] = quat_to_rotmat(q / nq)
-        self.cmd_Omega_d[idx] = w
+        self.cmd_R_d[idx] = _quat_to_rotmat_one(w / nq, x / nq, y / nq, z / nq)
+        self.cmd_Omega_d[idx] = w_d
         self.mode[idx] = MODE_ATTITUDE
         self.cmd_t_ns[idx] = int(t_ns)
+        self._dirty = True
 
     def set_rotor_command(self, idx: int, f4, t_ns: int) -> None:
         """Rotor-mode command (four rotor thrusts, N) for vehicle ``idx`` arrived at ``t_ns``."""
@@ -245,35 +285,58 @@ class Firmware:
         self.cmd_rotor_n[idx] = f
         self.mode[idx] = MODE_ROTOR
         self.cmd_t_ns[idx] = int(t_ns)
+        self._dirty = True
 
     def kill(self, idx: int) -> None:
         """Stop vehicle ``idx``'s motors for good (failure injection); the rotors spin down with τ."""
         self.killed[idx] = True
+        self._dirty = True
+
+    def _refresh(self) -> None:
+        """Re-derive what the update needs from the command arrays (once per batch of commands)."""
+        has = self.mode != MODE_NONE
+        # Earliest fleet time at which some command is stale (strictly older than the timeout).
+        self._stale_after_ns = int(self.cmd_t_ns[has].min()) + self._timeout_ns if has.any() else None
+        self._att = self.mode == MODE_ATTITUDE
+        self._rotor = self.mode == MODE_ROTOR
+        self._any_rotor = bool(self._rotor.any())
+        self._off_fresh = ~(self._att | self._rotor) | self.killed | (self._att & (self.cmd_thrust_n <
+                                                                                   self.config.idle_thrust_n))
+        self._any_off_fresh = bool(self._off_fresh.any())
+        self._cmd_l = list(zip(
+            self.mode.tolist(), self.cmd_t_ns.tolist(), self.cmd_thrust_n.tolist(),
+            self.cmd_R_d.reshape(self.n, 9).tolist(), self.cmd_Omega_d.tolist(), self.cmd_rotor_n.tolist(),
+            self.killed.tolist(), strict=True))
+        self._dirty = False
 
     # ------------------------------------------------------------------ the loop
     def mix(self, f: np.ndarray, M: np.ndarray) -> np.ndarray:
         """Saturated rotor thrusts (N, 4) for collective f (N,) and moments M (N, 3), attitude first."""
         f_max = self._f_max4
         # Roll/pitch part of the allocation (columns 1, 2 of A⁻¹), zero-mean over the rotors.
-        delta = np.matmul(self._A_rp, M[:, :2, None])[:, :, 0]
+        delta = self._A_rp[:, :, 0] * M[:, 0:1] + self._A_rp[:, :, 1] * M[:, 1:2]
         d_lo, d_hi = _min_reduce(delta, axis=1), _max_reduce(delta, axis=1)
         spread = d_hi - d_lo
-        if np.any(spread > self.f_max):
+        if _any(spread > self.f_max):
             scale = np.minimum(1.0, self.f_max / np.maximum(spread, 1e-12))
             delta *= scale[:, None]
             d_lo *= scale
             d_hi *= scale
         collective = self._A_f * f[:, None]
-        collective = np.minimum(np.maximum(collective, -d_lo[:, None]), (self.f_max - d_hi)[:, None])
-        u = collective + delta
+        np.maximum(collective, -d_lo[:, None], out=collective)
+        np.minimum(collective, (self.f_max - d_hi)[:, None], out=collective)
+        u = collective
+        u += delta
         # Yaw gets the headroom left: col·M3 ∈ [−u, f_max − u] for every rotor, i.e.
         # M3 ∈ [lo, lo + f_max/|col|] with lo = (f_max·[col < 0] − u)/col.
         lo = (self._f_neg - u) * self._inv_col
         m3_lo = _max_reduce(lo, axis=1)
-        m3_hi = _min_reduce(lo + self._yaw_span, axis=1)
+        lo += self._yaw_span
+        m3_hi = _min_reduce(lo, axis=1)
         m3 = np.minimum(np.maximum(M[:, 2], m3_lo), m3_hi)
         u += self._col * m3[:, None]
-        return np.minimum(np.maximum(u, 0.0), f_max)
+        np.maximum(u, 0.0, out=u)
+        return np.minimum(u, f_max, out=u)
 
     def update(
         self, t_ns: int, R: np.ndarray, Omega: np.ndarray, v: np.ndarray, on_ground: np.ndarray
@@ -284,17 +347,23 @@ class Firmware:
             R: (N, 3, 3) body-to-world rotations; Omega: (N, 3) body rates (rad/s);
             v: (N, 3) world velocity (m/s); on_ground: (N,) bool, vehicle touching the ground.
         """
-        cfg = self.config
         t_ns = int(t_ns)
         dt_ns = self._nominal_dt_ns if self._last_t_ns is None else t_ns - self._last_t_ns
         self._last_t_ns = t_ns
+        if self._dirty:
+            self._refresh()
+        any_stale = self._stale_after_ns is not None and t_ns > self._stale_after_ns
+        if self.vectorised:
+            return self._update_vector(t_ns, dt_ns, any_stale, R, Omega, v, on_ground)
+        return self._update_scalar(t_ns, dt_ns, any_stale, R, Omega, v, on_ground)
 
-        has_cmd = self.mode != MODE_NONE
-        stale = has_cmd & ((t_ns - self.cmd_t_ns) > self._timeout_ns)
-        any_stale = bool(_any(stale))
-        att = self.mode == MODE_ATTITUDE
+    def _update_vector(self, t_ns, dt_ns, any_stale, R, Omega, v, on_ground) -> np.ndarray:
+        cfg = self.config
+        R = np.asarray(R, dtype=float)
         f_cmd, R_d, Omega_d = self.cmd_thrust_n, self.cmd_R_d, self.cmd_Omega_d
+        att, rotor = self._att, self._rotor
         if any_stale:
+            stale = (self.mode != MODE_NONE) & ((t_ns - self.cmd_t_ns) > self._timeout_ns)
             # Failsafe setpoint: level at the current yaw, descend at a gentle rate.
             self.failsafe_landed &= stale  # a fresh command ends the failsafe
             self.failsafe_landed |= stale & np.asarray(on_ground, dtype=bool)
@@ -303,34 +372,152 @@ class Firmware:
             f_fs = self.mass_kg * (GRAVITY_MPS2 + cfg.descent_gain_per_s * (-cfg.descent_rate_mps - v[:, 2]))
             f_fs = np.maximum(f_fs, 0.0) / tilt_cos
             att = att | stale
+            rotor = rotor & ~stale
             f_cmd = np.where(stale, f_fs, f_cmd)
             R_d = np.where(stale[:, None, None], _yaw_rotmat(psi), R_d)
             Omega_d = np.where(stale[:, None], 0.0, Omega_d)
-        elif _any(self.failsafe_landed):
-            self.failsafe_landed[:] = False
-        self.failsafe_active = stale
+            self.failsafe_active = stale
+        else:
+            if self.failsafe_active is not self._no_stale:
+                self.failsafe_active = self._no_stale
+                self.failsafe_landed = np.zeros(self.n, dtype=bool)
 
         e_R, e_Omega = attitude_errors(R, R_d, Omega, Omega_d)
         JO = self.J * Omega
         gyro = Omega[:, _CYC1] * JO[:, _CYC2] - Omega[:, _CYC2] * JO[:, _CYC1]  # Ω × JΩ
-        M = gyro - self.k_R * e_R - self.k_Omega * e_Omega  # eq. (2)
-        u = self.mix(f_cmd, M)
+        gyro -= self.k_R * e_R
+        gyro -= self.k_Omega * e_Omega
+        u = self.mix(f_cmd, gyro)  # M = Ω × JΩ − k_R e_R − k_Ω e_Ω (eq. 2)
 
-        rotor = self.mode == MODE_ROTOR
-        if any_stale:
-            rotor = rotor & ~stale
-        if _any(rotor):
+        if self._any_rotor and _any(rotor):
             u_rot = np.minimum(np.maximum(self.cmd_rotor_n, 0.0), self._f_max4)
             u = np.where(rotor[:, None], u_rot, u)
-        off = ~(att | rotor) | self.killed | self.failsafe_landed | (att & (f_cmd < cfg.idle_thrust_n))
-        if _any(off):
-            u[off] = 0.0
+        if any_stale:
+            off = ~(att | rotor) | self.killed | self.failsafe_landed | (att & (f_cmd < cfg.idle_thrust_n))
+            if _any(off):
+                u[off] = 0.0
+        elif self._any_off_fresh:
+            u[self._off_fresh] = 0.0
         self.rotor_setpoint_n = u
 
         # First-order motor lag, exact discretisation over this tick.
         if dt_ns == self._nominal_dt_ns:
-            decay = self._nominal_decay
+            decay, gain = self._nominal_decay, self._nominal_gain
         else:
             decay = np.exp(-max(dt_ns, 0) * 1e-9 / self.tau_s)[:, None]
-        self.thrust_n = decay * self.thrust_n + (1.0 - decay) * u
+            gain = 1.0 - decay
+        self.thrust_n = decay * self.thrust_n + gain * u
         return self.thrust_n.copy()
+
+    def _update_scalar(self, t_ns, dt_ns, any_stale, R, Omega, v, on_ground) -> np.ndarray:
+        """The same tick as :meth:`_update_vector`, per vehicle in plain floats (small fleets)."""
+        n = self.n
+        cfg = self.config
+        Rl = np.asarray(R, dtype=float).reshape(n, 9).tolist()
+        Wl = np.asarray(Omega, dtype=float).reshape(n, 3).tolist()
+        thrust = self.thrust_n.tolist()
+        if any_stale:
+            vz = np.asarray(v, dtype=float).reshape(n, 3)[:, 2].tolist()
+            gl = np.asarray(on_ground, dtype=bool).reshape(n).tolist()
+        timeout = self._timeout_ns
+        idle = cfg.idle_thrust_n
+        if dt_ns != self._nominal_dt_ns:
+            lag = [(d, 1.0 - d) for d in (math.exp(-max(dt_ns, 0) * 1e-9 / tau) for tau in self._tau_l)]
+        else:
+            lag = self._nominal_l
+        stale_l, landed_l = self._stale_l, self._landed_l
+        new_stale = [False] * n if any_stale else stale_l
+        sp_rows, th_rows = [], []
+        for i in range(n):
+            mode, cmd_t, f, Rd, Wd, rotor_cmd, killed = self._cmd_l[i]
+            (J0, J1, J2, kR0, kR1, kR2, kW0, kW1, kW2, A_rp, A_f, col, inv_col, f_neg, span, f_max,
+             mass) = self._consts[i]
+            stale = any_stale and mode != MODE_NONE and t_ns - cmd_t > timeout
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = Rl[i]
+            if stale:
+                new_stale[i] = True
+                landed = landed_l[i] or gl[i]
+                psi = math.atan2(r10, r00)
+                f = mass * (GRAVITY_MPS2 + cfg.descent_gain_per_s * (-cfg.descent_rate_mps - vz[i]))
+                f = max(f, 0.0) / max(r22, 0.5)
+                c, s = math.cos(psi), math.sin(psi)
+                d00, d01, d02, d10, d11, d12, d20, d21, d22 = c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0
+                od0 = od1 = od2 = 0.0
+                att, rotor = True, False
+            else:
+                landed = False
+                d00, d01, d02, d10, d11, d12, d20, d21, d22 = Rd
+                od0, od1, od2 = Wd
+                att, rotor = mode == MODE_ATTITUDE, mode == MODE_ROTOR
+            landed_l[i] = landed
+            if killed or landed or not (att or rotor) or (att and f < idle):
+                u = [0.0, 0.0, 0.0, 0.0]
+            elif rotor:
+                u = [min(max(x, 0.0), f_max) for x in rotor_cmd]
+            else:
+                w0, w1, w2 = Wl[i]
+                # E = R_dᵀR and the errors of eq. (2).
+                e00 = d00 * r00 + d10 * r10 + d20 * r20
+                e01 = d00 * r01 + d10 * r11 + d20 * r21
+                e02 = d00 * r02 + d10 * r12 + d20 * r22
+                e10 = d01 * r00 + d11 * r10 + d21 * r20
+                e11 = d01 * r01 + d11 * r11 + d21 * r21
+                e12 = d01 * r02 + d11 * r12 + d21 * r22
+                e20 = d02 * r00 + d12 * r10 + d22 * r20
+                e21 = d02 * r01 + d12 * r11 + d22 * r21
+                e22 = d02 * r02 + d12 * r12 + d22 * r22
+                den = 2.0 * math.sqrt(max(1.0 + (e00 + e11 + e22), 1e-9))
+                jo0, jo1, jo2 = J0 * w0, J1 * w1, J2 * w2
+                # M = Ω × JΩ − k_R e_R − k_Ω e_Ω, e_Ω = Ω − EᵀΩ_d (eq. 2).
+                m0 = (w1 * jo2 - w2 * jo1) - kR0 * ((e21 - e12) / den) \
+                    - kW0 * (w0 - (od0 * e00 + od1 * e10 + od2 * e20))
+                m1 = (w2 * jo0 - w0 * jo2) - kR1 * ((e02 - e20) / den) \
+                    - kW1 * (w1 - (od0 * e01 + od1 * e11 + od2 * e21))
+                m2 = (w0 * jo1 - w1 * jo0) - kR2 * ((e10 - e01) / den) \
+                    - kW2 * (w2 - (od0 * e02 + od1 * e12 + od2 * e22))
+                u = _mix_one(f, m0, m1, m2, A_rp, A_f, col, inv_col, f_neg, span, f_max)
+            sp_rows.append(u)
+            decay, gain = lag[i]
+            th = thrust[i]
+            th_rows.append([decay * th[0] + gain * u[0], decay * th[1] + gain * u[1],
+                            decay * th[2] + gain * u[2], decay * th[3] + gain * u[3]])
+        if new_stale is not stale_l:
+            self._stale_l = new_stale
+        if any_stale or self.failsafe_active is not self._no_stale:
+            self.failsafe_active = np.array(new_stale) if any_stale else self._no_stale
+            self.failsafe_landed = np.array(landed_l)
+        self.rotor_setpoint_n = np.array(sp_rows)
+        self.thrust_n = np.array(th_rows)
+        return np.array(th_rows)
+
+
+def _quat_to_rotmat_one(w: float, x: float, y: float, z: float) -> list[list[float]]:
+    """Rotation matrix of a unit quaternion [w, x, y, z], as nested lists of floats."""
+    return [
+        [w * w + x * x - y * y - z * z, 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), w * w - x * x + y * y - z * z, 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z],
+    ]
+
+
+def _mix_one(f, m0, m1, m2, A_rp, A_f, col, inv_col, f_neg, span, f_max) -> list[float]:
+    """:meth:`Firmware.mix` for one vehicle, in floats (same operations, same order)."""
+    (a00, a01), (a10, a11), (a20, a21), (a30, a31) = A_rp
+    d0, d1, d2, d3 = a00 * m0 + a01 * m1, a10 * m0 + a11 * m1, a20 * m0 + a21 * m1, a30 * m0 + a31 * m1
+    d_lo, d_hi = min(d0, d1, d2, d3), max(d0, d1, d2, d3)
+    spread = d_hi - d_lo
+    if spread > f_max:
+        scale = min(1.0, f_max / max(spread, 1e-12))
+        d0, d1, d2, d3 = d0 * scale, d1 * scale, d2 * scale, d3 * scale
+        d_lo *= scale
+        d_hi *= scale
+    lo_c, hi_c = -d_lo, f_max - d_hi
+    u0 = min(max(A_f[0] * f, lo_c), hi_c) + d0
+    u1 = min(max(A_f[1] * f, lo_c), hi_c) + d1
+    u2 = min(max(A_f[2] * f, lo_c), hi_c) + d2
+    u3 = min(max(A_f[3] * f, lo_c), hi_c) + d3
+    l0, l1, l2, l3 = (f_neg[0] - u0) * inv_col[0], (f_neg[1] - u1) * inv_col[1], (f_neg[2] - u2) * inv_col[2], \
+        (f_neg[3] - u3) * inv_col[3]
+    m3 = min(max(m2, max(l0, l1, l2, l3)), min(l0 + span[0], l1 + span[1], l2 + span[2], l3 + span[3]))
+    return [min(max(u0 + col[0] * m3, 0.0), f_max), min(max(u1 + col[1] * m3, 0.0), f_max),
+            min(max(u2 + col[2] * m3, 0.0), f_max), min(max(u3 + col[3] * m3, 0.0), f_max)]

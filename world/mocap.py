@@ -16,11 +16,12 @@ body-rate noise near 0.1 rad/s while adding ≈ 10 ms of lag.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MocapConfig", "MocapEmulator", "quat_multiply", "quat_conjugate", "quat_log", "quat_exp"]
+__all__ = ["MocapConfig", "MocapEmulator", "SCALAR_MAX_N", "quat_multiply", "quat_conjugate", "quat_log", "quat_exp"]
 
 
 @dataclass(frozen=True)
@@ -88,22 +89,34 @@ def _lowpass_alpha(cutoff_hz: float | None, dt_s: float) -> float:
     return float(1.0 - np.exp(-2.0 * np.pi * cutoff_hz * dt_s))
 
 
-class MocapEmulator:
-    """Noisy, delayed pose of N vehicles with velocities by numerical differentiation."""
+# Fleets up to this size are sampled in plain Python floats (the same operations in the same order
+# as the batched numpy path, which pays ~1 µs of overhead per call on arrays this small).
+SCALAR_MAX_N = 8
 
-    def __init__(self, n: int, config: MocapConfig, rng: np.random.Generator) -> None:
+
+class MocapEmulator:
+    """Noisy, delayed pose of N vehicles with velocities by numerical differentiation.
+
+    ``vectorise`` picks the implementation (None: plain floats for N ≤ ``SCALAR_MAX_N``, numpy
+    batches beyond); both draw the same random numbers and give the same samples.
+    """
+
+    def __init__(self, n: int, config: MocapConfig, rng: np.random.Generator, *,
+                 vectorise: bool | None = None) -> None:
         if config.buffer_s * 1e3 <= config.latency_ms:
             raise ValueError("buffer_s must exceed latency_ms")
         self.n = int(n)
         self.config = config
         self._rng = rng
+        self.vectorised = bool(self.n > SCALAR_MAX_N if vectorise is None else vectorise)
         self.latency_ns = int(round(config.latency_ms * 1e6))
         # Sized for 1 ms records; older records are overwritten.
         self._cap = int(np.ceil(config.buffer_s * 1e3)) + 2
-        self._t = np.full(self._cap, np.iinfo(np.int64).min, dtype=np.int64)
-        self._p = np.zeros((self._cap, self.n, 3))
-        self._q = np.zeros((self._cap, self.n, 4))
-        self._q[:, :, 0] = 1.0
+        self._t = [_NEVER] * self._cap
+        self._pose = np.zeros((self._cap, self.n, 7))  # rows [p, q], as MuJoCo's qpos of a free joint
+        self._pose[:, :, 3] = 1.0
+        self._p = self._pose[:, :, 0:3]
+        self._q = self._pose[:, :, 3:7]
         self._count = 0
         self._prev_t_ns: int | None = None
         self._prev_p = np.zeros((self.n, 3))
@@ -119,25 +132,40 @@ class MocapEmulator:
         self._q[k] = q
         self._count += 1
 
-    def measured_truth(self, t_ns: int) -> tuple[int, np.ndarray, np.ndarray]:
-        """(stamp, p, q) of the noise-free record a sample at ``t_ns`` reports (latest ≤ t − latency).
+    def record_qpos(self, t_ns: int, qpos: np.ndarray) -> None:
+        """:meth:`record` from (N, 7) rows [p, q] (MuJoCo's free-joint qpos) in one copy."""
+        k = self._count % self._cap
+        self._t[k] = t_ns
+        self._pose[k] = qpos
+        self._count += 1
 
-        When nothing that old has been recorded yet, the oldest record is used.
-        """
+    def _slot(self, t_ns: int) -> int:
+        """Ring index of the newest record at or before t − latency (else the oldest record kept)."""
         if self._count == 0:
             raise RuntimeError("no pose recorded yet")
         target = int(t_ns) - self.latency_ns
-        valid = self._t > np.iinfo(np.int64).min
-        ok = valid & (self._t <= target)
-        if np.any(ok):
-            k = int(np.argmax(np.where(ok, self._t, np.iinfo(np.int64).min)))
-        else:
-            k = int(np.argmin(np.where(valid, self._t, np.iinfo(np.int64).max)))
-        return int(self._t[k]), self._p[k].copy(), self._q[k].copy()
+        cap, ts = self._cap, self._t
+        k = (self._count - 1) % cap
+        for _ in range(min(self._count, cap) - 1):  # records are in time order: walk back from the newest
+            if ts[k] <= target:
+                return k
+            k = (k - 1) % cap
+        return k
+
+    def measured_truth(self, t_ns: int) -> tuple[int, np.ndarray, np.ndarray]:
+        """(stamp, p, q) of the noise-free record a sample at ``t_ns`` reports (the latest record at or
+        before t − latency; of two records with the same stamp, the later).
+
+        When nothing that old has been recorded yet, the oldest record is used.
+        """
+        k = self._slot(t_ns)
+        return self._t[k], self._p[k].copy(), self._q[k].copy()
 
     def sample(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The measurement at fleet time ``t_ns``: (p (N,3) m, v (N,3) m/s world, q (N,4) [w,x,y,z],
         w (N,3) rad/s body rates)."""
+        if not self.vectorised:
+            return self._sample_scalar(int(t_ns))
         cfg = self.config
         _, p_true, q_true = self.measured_truth(t_ns)
         p = p_true + self._rng.normal(0.0, cfg.noise_pos_m, size=(self.n, 3))
@@ -158,3 +186,66 @@ class MocapEmulator:
         self._prev_p = p
         self._prev_q = q
         return p.copy(), self._v.copy(), q.copy(), self._w.copy()
+
+    def _sample_scalar(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`sample` per vehicle in floats: same random draws, same operations."""
+        cfg = self.config
+        pose = self._pose[self._slot(t_ns)].tolist()
+        noise_p = self._rng.normal(0.0, cfg.noise_pos_m, size=(self.n, 3)).tolist()
+        noise_a = self._rng.normal(0.0, cfg.noise_att_rad, size=(self.n, 3)).tolist()
+        diff = self._prev_t_ns is not None and t_ns > self._prev_t_ns
+        if diff:
+            dt = (t_ns - self._prev_t_ns) * 1e-9
+            a_v = _lowpass_alpha(cfg.velocity_cutoff_hz, dt)
+            a_w = _lowpass_alpha(cfg.rate_cutoff_hz, dt)
+            vel, rate = self._v.tolist(), self._w.tolist()
+        prev_p, prev_q = self._prev_p.tolist(), self._prev_q.tolist()
+        ps, qs = [], []
+        for i in range(self.n):
+            px, py, pz, aw, ax, ay, az = pose[i]
+            nx, ny, nz = noise_p[i]
+            p = [px + nx, py + ny, pz + nz]
+            # dq = exp(δθ) (quat_exp), q = q_true ⊗ dq, normalised.
+            rx, ry, rz = noise_a[i]
+            angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+            half = 0.5 * angle
+            k = math.sin(half) / max(angle, 1e-300) if angle > 1e-12 else 0.5
+            bw, bx, by, bz = math.cos(half), k * rx, k * ry, k * rz
+            qw = aw * bw - ax * bx - ay * by - az * bz
+            qx = aw * bx + ax * bw + ay * bz - az * by
+            qy = aw * by - ax * bz + ay * bw + az * bx
+            qz = aw * bz + ax * by - ay * bx + az * bw
+            nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / nq, qx / nq, qy / nq, qz / nq
+            cw, cx, cy, cz = prev_q[i]
+            if qw * cw + qx * cx + qy * cy + qz * cz < 0.0:  # keep the sign continuous
+                qw, qx, qy, qz = -qw, -qx, -qy, -qz
+            if diff:
+                pp = prev_p[i]
+                v = vel[i]
+                for a in range(3):
+                    v[a] += a_v * ((p[a] - pp[a]) / dt - v[a])
+                # Body rate: log(q_prev⁻¹ ⊗ q) / dt (quat_log, the shorter way round).
+                cx, cy, cz = -cx, -cy, -cz
+                ew = cw * qw - cx * qx - cy * qy - cz * qz
+                ex = cw * qx + cx * qw + cy * qz - cz * qy
+                ey = cw * qy - cx * qz + cy * qw + cz * qx
+                ez = cw * qz + cx * qy - cy * qx + cz * qw
+                if ew < 0.0:
+                    ew, ex, ey, ez = -ew, -ex, -ey, -ez
+                s = math.sqrt(ex * ex + ey * ey + ez * ez)
+                kk = 2.0 * math.atan2(s, ew) / max(s, 1e-300) if s > 1e-12 else 2.0
+                w = rate[i]
+                w[0] += a_w * (kk * ex / dt - w[0])
+                w[1] += a_w * (kk * ey / dt - w[1])
+                w[2] += a_w * (kk * ez / dt - w[2])
+            ps.append(p)
+            qs.append([qw, qx, qy, qz])
+        if diff:
+            self._v, self._w = np.array(vel), np.array(rate)
+        self._prev_t_ns = t_ns
+        self._prev_p, self._prev_q = np.array(ps), np.array(qs)
+        return np.array(ps), self._v.copy(), np.array(qs), self._w.copy()
+
+
+_NEVER = np.iinfo(np.int64).min

@@ -1,0 +1,70 @@
+"""More end-to-end runs through real processes: determinism, the virtual leader, a silent failure."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from tests.test_e2e_formation import _fly
+from tools.mcaplog import iter_messages
+
+_NS = 1_000_000_000
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_runs_with_the_same_seed_are_identical(children, tmp_path):
+    o = ["leader.duration_s=3", "fleet.seed=7"]
+    runs = [_fly(children, tmp_path, f"det{k}", o, scenario="single.toml") for k in range(2)]
+    streams = []
+    for _, run in runs:
+        msgs = [(topic, t, payload) for topic, t, payload in iter_messages(run.path)
+                if topic.rsplit("/", 2)[-2] in ("truth", "state", "cmd", "plan")]
+        streams.append(sorted(msgs))
+    assert len(streams[0]) > 1000
+    assert streams[0] == streams[1]
+    other = _fly(children, tmp_path, "det_other_seed", ["leader.duration_s=3", "fleet.seed=8"], scenario="single.toml")
+    state = [p for topic, _, p in sorted(iter_messages(other[1].path, topic_glob="**/state/1"))]
+    assert state != [p for topic, _, p in streams[0] if topic.endswith("/state/1")], "the seed must matter"
+
+
+@pytest.mark.timeout(400)
+def test_virtual_leader_leads_three_followers(children, tmp_path):
+    scen, run = _fly(children, tmp_path, "virtual", ["robot[0].role=\"virtual-leader\"", "leader.duration_s=10"])
+    assert 1 not in run.truth_t, "a virtual leader has no vehicle"
+    t0, t1 = int((scen.leader.start_s + 2) * _NS), int(scen.track_end_s * _NS)
+    leader_plan = run.plans[1][0][1]
+    for i in (2, 3, 4):
+        t = run.truth_t[i]
+        m = (t >= t0) & (t <= t1)
+        want = leader_plan.evaluate(t[m])[:, :3] + scen.shape_vector(i)[:3]
+        err = np.linalg.norm(run.truth_p[i][m] - want, axis=1)
+        print(f"robot {i} vs virtual leader + s_1{i}: RMS {np.sqrt(np.mean(err**2)) * 100:.2f} cm", file=sys.stderr)
+        assert np.sqrt(np.mean(err**2)) < 0.05
+
+
+@pytest.mark.timeout(400)
+def test_silent_robot_parks_and_the_others_drop_it(children, tmp_path):
+    t_f = 8.0
+    scen, run = _fly(children, tmp_path, "silent", [f"failure=[{{robot = 2, t_s = {t_f}, kind = \"silent\"}}]",
+                                                     "leader.duration_s=8"])
+    sent_after = [t for t, _ in run.plans[2] if t >= t_f * _NS]
+    assert not sent_after, "a silent robot transmits nothing"
+    timeout = scen.formation.failure_timeout_s
+    for i in (3, 4):
+        st = sorted(run.status[i], key=lambda d: d["t_ns"])
+        zero = next(d["t_ns"] for d in st if d["t_ns"] >= t_f * _NS and d["weights"].get("2", 1) == 0)
+        assert (zero - t_f * _NS) / _NS <= timeout + 0.05 + 0.1
+    # robot 2 flew to its parking point, out of the formation, and kept clear of everyone
+    ev = next(e for e in run.events if e.get("source") == "agent/2" and e["kind"] == "failure")
+    park = np.asarray(ev["details"]["park"])
+    t = run.truth_t[2]
+    late = (t > (t_f + 4) * _NS) & (t <= scen.track_end_s * _NS)
+    assert np.linalg.norm(run.truth_p[2][late] - park, axis=1).max() < 0.05
+    after = t >= t_f * _NS
+    gaps = [np.linalg.norm(run.truth_p[2][after] - run.truth_p[j][np.isin(run.truth_t[j], t[after])], axis=1).min()
+            for j in (1, 3, 4)]
+    print("closest approach of the parked robot (m):", [round(g, 2) for g in gaps], file=sys.stderr)
+    assert min(gaps) > 0.4
+    assert not [e for e in run.events if e.get("kind") == "collision"]
