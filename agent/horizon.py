@@ -44,6 +44,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import lru_cache
 from math import comb, factorial
 
 import numpy as np
@@ -94,16 +95,12 @@ class HorizonConfig:
             raise ValueError(f"quadrature_nodes must be >= degree + 1 = {self.degree + 1}")
 
 
-def _derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index and factor tables with d^r/dτ^r τ^p = fall[r, p] · τ^idx[r, p] (fall = 0 where p < r)."""
-    p = np.arange(n1)
-    idx = np.zeros((up_to + 1, n1), dtype=np.intp)
-    fall = np.zeros((up_to + 1, n1))
-    for r in range(up_to + 1):
-        ok = p >= r
-        idx[r, ok] = p[ok] - r
-        fall[r, ok] = [factorial(i) // factorial(i - r) for i in p[ok]]
-    return idx, fall
+@lru_cache(maxsize=16)
+def _falls(K: int, n1: int) -> np.ndarray:
+    """falls[r, p] = (p + r)!/p!: coefficient p of the r-th derivative comes from power p + r."""
+    out = np.array([[factorial(p + r) // factorial(p) for p in range(n1)] for r in range(K)], dtype=float)
+    out.setflags(write=False)
+    return out
 
 
 class RecedingHorizonPlanner:
@@ -151,72 +148,95 @@ class RecedingHorizonPlanner:
         self._hess, self._amat, self._lin = hess, amat, lin
         self._kkt_cond = float(np.linalg.cond(kkt))
         self._offsets = np.concatenate([[0.0], self._nodes_s])
-        self._bases: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._stack: tuple | None = None  # the neighbours' stacked coefficient tables, see _tables_for
         self.last_solve_s = 0.0
 
     # -- desired state ---------------------------------------------------------------------------------
 
-    def _basis(self, n1: int) -> tuple[np.ndarray, np.ndarray]:
-        basis = self._bases.get(n1)
-        if basis is None:
-            basis = self._bases[n1] = _derivative_basis(n1, self._k)
-        return basis
+    def _tables_for(self, plans: list[PiecewisePolynomial], n1: int):
+        """Derivative-coefficient tables of the plans, stacked: (M, n1, (k+1)·4) over all their M
+        segments, entry [s, p, r·4 + a] multiplying τ^p in derivative r of axis a on segment s; plus
+        each plan's first row in the stack and the stacked segment start times (s).
+
+        Cached while the same plan objects are in use (a neighbour's plan is used until it sends the
+        next one; the leader's re-broadcasts repeat).
+        """
+        key = tuple(id(p) for p in plans)
+        hit = self._stack
+        if hit is not None and hit[0] == key and hit[1] == n1 and all(a is b for a, b in zip(hit[2], plans,
+                                                                                              strict=True)):
+            return hit[3], hit[4], hit[5]
+        K = self._k + 1
+        falls = _falls(K, n1)
+        tables, firsts, starts, row = [], [], [], 0
+        for plan in plans:
+            c = plan.coeffs
+            m, _, npl = c.shape
+            table = np.zeros((m, n1, K, AXES))
+            for r in range(min(K, npl)):
+                table[:, : npl - r, r, :] = (c[:, :, r:] * falls[r, : npl - r]).transpose(0, 2, 1)
+            tables.append(table.reshape(m, n1, K * AXES))
+            starts.append(plan.knots_s[:-1])
+            firsts.append(row)
+            row += m
+        stack = np.concatenate(tables) if len(tables) > 1 else tables[0]
+        seg_start = np.concatenate(starts)
+        self._stack = (key, n1, tuple(plans), stack, firsts, seg_start)
+        return stack, firsts, seg_start
 
     def _desired_samples(self, t_ns: int, offsets_s: np.ndarray, plans, weights, shape_to, own_yaw):
         """x_d and its derivatives 0..k at t_ns + offsets (ascending): (P, k+1, 4), eq. (5), sign fixed.
 
-        Only the segment lookup loops over neighbours; evaluation and averaging are one batch.
+        One batch for all neighbours: locate each sample's segment, raise the local times to every
+        power once, and one product with the plans' (cached) derivative-coefficient tables gives every
+        derivative of every axis at every sample.
         """
         used = [(j, float(c)) for j, c in weights.items() if c > 0.0 and j in plans]
         if not used:
             raise ValueError("no neighbour with a positive weight and a plan: nothing to plan against")
-        n_p = offsets_s.size
-        n_j = len(used)
-        taus = np.empty((n_j, n_p))
-        segs = np.empty((n_j, n_p), dtype=np.intp)
-        outside = None
-        coeffs = []
-        base = 0
-        n1 = max(plans[j].coeffs.shape[2] for j, _ in used)
-        for row, (j, _) in enumerate(used):
-            plan = plans[j]
+        ps = [plans[j] for j, _ in used]
+        for (j, _), plan in zip(used, ps, strict=True):
             if plan.n_axes != AXES:
                 raise ValueError(f"neighbour {j}'s plan has {plan.n_axes} axes, expected {AXES}")
-            knots = plan.knots_s
-            end = knots[-1]
-            t_rel = (int(t_ns) - plan.t0_ns) * 1e-9 + offsets_s
-            if t_rel[0] < 0.0 or t_rel[-1] > end:  # a plan holds its end values outside its span
-                t_rel_raw = t_rel
-                t_rel = np.minimum(np.maximum(t_rel, 0.0), end)
-                if outside is None:
-                    outside = np.zeros((n_j, n_p), dtype=bool)
-                outside[row] = (t_rel_raw < 0.0) | (t_rel_raw > end)
-            m = plan.n_segments
+        n_p, n_j = offsets_s.size, len(used)
+        K = self._k + 1
+        n1 = max(p.coeffs.shape[2] for p in ps)
+        stack, firsts, seg_start = self._tables_for(ps, n1)
+        t_ns = int(t_ns)
+        bases = [(t_ns - p.t0_ns) * 1e-9 for p in ps]
+        ends = [p.duration_s for p in ps]
+        t_rel = np.add.outer(np.array(bases), offsets_s)  # (J, P), seconds since each plan's start
+        off_first, off_last = float(offsets_s[0]), float(offsets_s[-1])
+        outside = None
+        if any(b + off_first < 0.0 or b + off_last > e for b, e in zip(bases, ends, strict=True)):
+            # A plan holds its end values outside its span (derivatives zero).
+            e_col = np.array(ends)[:, None]
+            outside = (t_rel < 0.0) | (t_rel > e_col)
+            t_rel = np.minimum(np.maximum(t_rel, 0.0), e_col)
+        segs = np.empty((n_j, n_p), dtype=np.intp)
+        for row, p in enumerate(ps):
+            m = p.n_segments
             if m == 1:
-                taus[row] = t_rel
-                segs[row] = base
+                segs[row] = firsts[row]
             else:
-                k = np.minimum(np.searchsorted(knots, t_rel, side="right") - 1, m - 1)
-                taus[row] = t_rel - knots[k]
-                segs[row] = k + base
-            c = plan.coeffs
-            coeffs.append(c if c.shape[2] == n1 else np.pad(c, ((0, 0), (0, 0), (0, n1 - c.shape[2]))))
-            base += m
-        idx, fall = self._basis(n1)
-        pw = np.vander(taus.reshape(-1), n1, increasing=True)
-        basis = pw[:, idx] * fall  # (J·P, k+1, n+1): every derivative of every power of τ
-        gathered = np.concatenate(coeffs)[segs.reshape(-1)]  # (J·P, 4, n+1)
-        vals = np.matmul(basis, gathered.transpose(0, 2, 1)).reshape(n_j, n_p, self._k + 1, AXES)
+                segs[row] = np.minimum(np.searchsorted(p.knots_s, t_rel[row], side="right") - 1, m - 1)
+                segs[row] += firsts[row]
+        segs = segs.reshape(-1)
+        pw = np.empty((n_j * n_p, n1))
+        pw[:, 0] = 1.0
+        pw[:, 1:] = (t_rel.reshape(-1) - seg_start[segs])[:, None]
+        np.multiply.accumulate(pw, axis=1, out=pw)  # τ^p
+        vals = np.matmul(pw[:, None, :], stack[segs])[:, 0, :].reshape(n_j, n_p, K * AXES)
         if outside is not None:
-            vals[:, :, 1:, :][outside] = 0.0
+            vals[:, :, AXES:][outside] = 0.0
         # Renormalise in case the given weights do not sum to 1 over the neighbours with plans.
         w = np.array([c for _, c in used])
         w /= w.sum()
         shapes = np.array([np.asarray(shape_to[j], dtype=float).reshape(AXES) for j, _ in used])
         # One 2π shift per neighbour, chosen at the first sample, keeps its yaw term continuous.
-        turns = np.round((vals[:, 0, 0, 3] - shapes[:, 3] - own_yaw) / (2.0 * np.pi))
+        turns = np.round((vals[:, 0, 3] - shapes[:, 3] - own_yaw) / (2.0 * np.pi))
         shapes[:, 3] += 2.0 * np.pi * turns
-        acc = (w @ vals.reshape(n_j, -1)).reshape(n_p, self._k + 1, AXES)
+        acc = (w @ vals.reshape(n_j, -1)).reshape(n_p, K, AXES)
         acc[:, 0, :] -= w @ shapes
         return acc
 

@@ -28,7 +28,10 @@ from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, en
 from wire.scenario import Scenario, load_scenario
 from wire.transport import Endpoints, declare_alive, open_session, watch_alive
 
-__all__ = ["AgentProcessConfig", "main", "cli"]
+__all__ = ["AgentProcessConfig", "main", "cli", "CLOCK_OFFSET_WARN_MS"]
+
+# Beyond this, plans from neighbours are mistimed enough to show in the shape error (1 cm at 1 m/s).
+CLOCK_OFFSET_WARN_MS = 10.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,10 @@ class _Agent:
         self.plans_in: list[Plan] = []  # received, not yet handed to the core
         self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
+        self.ticks_run = 0
+        self.epoch_ns = 0
+        self.offsets_ms: list[float] = []
+        self._offset_warned = 0.0
         self.stop = threading.Event()
 
     def _on_alive(self, name: str, alive: bool) -> None:
@@ -88,6 +95,9 @@ class _Agent:
         if isinstance(msg, State):
             self.pending[msg.t_ns] = StateEstimate(msg.t_ns, msg.p, msg.v, msg.q, msg.w)
         elif pk.kind == "clock":
+            self.epoch_ns = msg.epoch_ns
+            if not self.lockstep:
+                self._clock_offset(msg.t_ns, rec.wall_ns)
             if not self.core.has_vehicle:
                 self.pending.setdefault(msg.t_ns, None)
         elif isinstance(msg, Plan):
@@ -101,6 +111,20 @@ class _Agent:
                 self.netem_t = max(self.netem_t, msg.t_ns)
             elif src.startswith("agent/") and src[6:].isdigit():
                 self.done_marker[int(src[6:])] = max(self.done_marker.get(int(src[6:]), -1), msg.t_ns)
+
+    def _clock_offset(self, t_ns: int, wall_ns: int) -> None:
+        """Realtime: this host's fleet time at arrival minus the world's stamp — clock offset plus
+        transport latency (the paper assumes synchronised clocks; we measure how far off they are)."""
+        if not self.epoch_ns:
+            return
+        off_ms = ((wall_ns - self.epoch_ns) - t_ns) * 1e-6
+        self.offsets_ms.append(off_ms)
+        del self.offsets_ms[:-500]
+        if abs(off_ms) > CLOCK_OFFSET_WARN_MS and time.monotonic() - self._offset_warned > 5.0:
+            self._offset_warned = time.monotonic()
+            self.events.emit(t_ns, "clock_offset", offset_ms=off_ms, bound_ms=CLOCK_OFFSET_WARN_MS)
+            self.log.warning("clock offset against the world %.1f ms (bound %.0f ms): synchronise clocks "
+                             "(chrony/PTP)", off_ms, CLOCK_OFFSET_WARN_MS)
 
     def _inputs_complete(self, t_ns: int) -> bool:
         if not self.lockstep or self.core.is_leader:
@@ -137,6 +161,8 @@ class _Agent:
             self.events.emit(t_ns, kind, **details)
         if out.status is not None:
             st = out.status
+            if self.offsets_ms:
+                st["figures"]["clock_offset_ms"] = float(np.median(self.offsets_ms))
             self.pub_status.put(Status(id=self.id, t_ns=t_ns, mode=st["mode"], weights=st["weights"],
                                        ages=st["ages"], figures=st["figures"]).to_bytes())
         if self.core.has_vehicle:
@@ -175,12 +201,14 @@ class _Agent:
                 est = self.pending.pop(t_ns)
                 self.pending.clear()
             self._run_tick(t_ns, est)
+            self.ticks_run += 1
             if t_ns >= end_ns:
                 break
         us = self.core.solve_times_us()
         ages = np.asarray(self.plan_ages_ms) if self.plan_ages_ms else np.zeros(1)
         self.events.emit(self.now_ns, "agent_end", solve_us=us[-2000:], dropped=dict(self.rejects.counts),
                          phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
+                         cpu_s=time.process_time(), ticks=self.ticks_run,
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
         time.sleep(0.2)

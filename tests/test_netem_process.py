@@ -363,3 +363,45 @@ def test_runtime_change_to_rho_0_stops_delivery_and_followers_go_on(children, tm
     rms = _shape_rms(mcap, scen, t_apply, t_apply + int(0.4e9))
     print(f"shape error RMS {rms * 100:.2f} cm in the 0.4 s after the change", file=sys.stderr)
     assert rms < 0.03  # 1.3 cm over the same window with no change (docs/netem.md)
+
+
+@pytest.mark.timeout(60)
+def test_realtime_forwards_on_arrival_and_a_timer_delivers_delayed_plans(children, tmp_path):
+    fleet = f"netemrt{free_tcp_port()}"
+    keys = Keys(fleet)
+    ep = loopback_endpoint(free_tcp_port())
+    with open_session(Endpoints(listen=(ep,))) as s:
+        tap = _Tap()
+        arrived: list[int] = []  # monotonic ns of each rx, parallel to tap.items (one subscriber: in order)
+
+        def on_rx(sample: Any) -> None:
+            arrived.append(time.monotonic_ns())
+            tap(sample)
+
+        sub = s.declare_subscriber(keys.prefix + "/rx/**", on_rx)
+        proc = children.start(["-m", "netem.process", "--scenario", str(FORMATION), "--connect", ep,
+                               "--set", f'fleet.name="{fleet}"', "--set", 'fleet.clock="realtime"',
+                               "--set", "netem.delay_ms=300"], log=tmp_path / "netem.log")
+        wait_alive(s, fleet, ["netem"], 30)
+        s.put(keys.clock, Clock(t_ns=0, tick=0, epoch_ns=time.time_ns()).to_bytes())
+        time.sleep(0.2)  # the clock only sets netem's epoch; give it time to arrive before the plan
+
+        def send_and_wait(p: bytes, n_before: int) -> list[float]:
+            t_sent = time.monotonic_ns()
+            s.put(keys.plan(2), p)
+            assert tap.wait_for(lambda it: len(it) >= n_before + 3, 10)
+            assert sorted(tap.since(n_before)) == sorted((keys.rx_plan(j, 2), p) for j in (1, 3, 4))
+            return [(t - t_sent) / 1e6 for t in arrived[n_before:n_before + 3]]
+
+        waited = send_and_wait(_plan(2, 1, 0).to_bytes(), 0)
+        print(f"delay_ms = 300: delivered after {min(waited):.1f}..{max(waited):.1f} ms wall", file=sys.stderr)
+        assert min(waited) >= 300.0 - 2.0 and max(waited) < 300.0 + 250.0
+        # a run-time change applies on arrival in realtime (there is no tick to wait for)
+        s.put(keys.netem_config, msgpack.packb({"delay_ms": 0.0}))
+        time.sleep(0.3)  # no ack in realtime; the assert below would catch a change not yet applied
+        waited = send_and_wait(_plan(2, 2, 0).to_bytes(), 3)
+        print(f"delay_ms = 0: delivered after {min(waited):.1f}..{max(waited):.1f} ms wall", file=sys.stderr)
+        assert max(waited) < 150.0
+        sub.undeclare()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0

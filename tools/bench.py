@@ -45,17 +45,24 @@ def bench_lockstep(scenario: Path, overrides: Sequence[str] = ()) -> dict[str, f
         rc = launch(LaunchConfig(scenario_path=scenario, out_dir=Path(d) / "run", overrides=tuple(overrides),
                                  progress=False, log_level="WARNING"))
         summ = json.loads((Path(d) / "run" / "summary.json").read_text()) if rc == 0 else {}
+    robots = summ.get("robots", {})
     return {"exit": rc, "real_time_factor": summ.get("real_time_factor"), "wall_s": summ.get("wall_time_s"),
-            "fleet_s": summ.get("duration_s")}
+            "fleet_s": summ.get("duration_s"),
+            "cpu_per_agent_s": {k: r.get("agent_cpu_s") for k, r in robots.items()},
+            "plan_bytes_median": {k: r.get("plan_bytes", {}).get("median") for k, r in robots.items()}}
+
+
+def _f(x: object) -> str:
+    return f"{x:.2f}" if isinstance(x, float) else str(x)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formflight bench", description=__doc__.splitlines()[0])
     ap.add_argument("--only", action="append", default=[],
-                    choices=["minsnap", "horizon", "se3", "world", "lockstep"], help="run only these")
+                    choices=["minsnap", "horizon", "se3", "world", "lockstep", "formation"], help="run only these")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     a = ap.parse_args(argv)
-    want = set(a.only) or {"minsnap", "horizon", "se3", "world", "lockstep"}
+    want = set(a.only) or {"minsnap", "horizon", "se3", "world", "lockstep", "formation"}
     res: dict[str, object] = {}
 
     def show(name: str, value: object) -> None:
@@ -85,7 +92,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             show(f"world step N={n} (µs)", f"{us:.0f} per 1 ms step  ({us / n:.1f} per vehicle)")
     if "lockstep" in want:
         r = bench_lockstep(_SCEN / "single.toml")
-        show("lockstep single.toml", f"RTF {r['real_time_factor']}  wall {r['wall_s']} s  (target RTF ≥ 5)")
+        show("lockstep single.toml", f"RTF {_f(r['real_time_factor'])}  wall {_f(r['wall_s'])} s  (target RTF ≥ 5)")
+    if "formation" in want:
+        r = bench_lockstep(_SCEN / "formation.toml")
+        show("lockstep formation.toml", f"RTF {_f(r['real_time_factor'])}  wall {_f(r['wall_s'])} s "
+             f"for {_f(r['fleet_s'])} s of fleet time")
+        fleet = r["fleet_s"] or 1.0
+        cpu = {k: v for k, v in r["cpu_per_agent_s"].items() if v is not None}
+        show("CPU per agent (% of a core)", {k: _f(100 * v / (r["wall_s"] or 1)) for k, v in cpu.items()})
+        show("CPU per agent per fleet s", {k: _f(v / fleet) for k, v in cpu.items()})
+        show("plan bytes (median)", f"{r['plan_bytes_median']}  (target ≤ 300 B per follower plan)")
     if a.json:
         print(json.dumps(res))
     return 0

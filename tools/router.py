@@ -190,8 +190,8 @@ def bench_deploy(n: int = 500) -> dict[str, Any]:
         port = free_tcp_port()
         rcfg = write_zenoh_config(Path(d), "router", mode="router", listen=(f"tls/127.0.0.1:{port}",))
         stop = threading.Event()
-        router = threading.Thread(target=main, args=(RouterConfig(listen=(), config_file=str(rcfg),
-                                                                  log_level="WARNING", announce=False), stop), daemon=True)
+        rc = RouterConfig(listen=(), config_file=str(rcfg), log_level="WARNING", announce=False)
+        router = threading.Thread(target=main, args=(rc, stop), daemon=True)
         router.start()
         try:
             _wait_listening(port)

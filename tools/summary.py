@@ -132,6 +132,8 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                     entry["solve_us"] = {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
                                          "n": int(us.size)}
                 entry["dropped_messages"] = ev.get("details", {}).get("dropped", {})
+                if "cpu_s" in ev.get("details", {}):
+                    entry["agent_cpu_s"] = ev["details"]["cpu_s"]
                 if ev.get("details", {}).get("plans_received"):
                     entry["plan_age_on_arrival_ms"] = ev["details"].get("plan_age_ms")
                     entry["plans_received"] = ev["details"]["plans_received"]
