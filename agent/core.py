@@ -72,7 +72,10 @@ class AgentCore:
         self.has_vehicle = self.robot.has_vehicle
         self.params = s.model_params(robot_id)
         self.tick_ns = int(round(_NS / s.control.rate_hz))
-        self.status_every = max(1, int(round(s.control.rate_hz / 10)))
+        self.status_ns = 100_000_000  # status at 10 Hz
+        # Periodic work is due at the first tick at or after its time (a realtime agent that fell
+        # behind skips ticks, and must not skip the work with them).
+        self._due: dict[str, int] = {"status": 0, "rebroadcast": 0, "replan": 0}
         gains = PositionGains.from_bandwidth(self.params.mass_kg)
         if s.control.k_r is not None or s.control.k_v is not None:
             gains = PositionGains(k_r=s.control.k_r or gains.k_r, k_v=s.control.k_v or gains.k_v)
@@ -133,7 +136,7 @@ class AgentCore:
             p, yaw = est.p, _yaw_of(est.q)
         self._failures(t_ns, p, yaw, out)
         if self.is_leader:
-            if self.transmitting and t_ns % self.rebroadcast_ns == 0:
+            if self.transmitting and self._is_due("rebroadcast", t_ns, self.rebroadcast_ns):
                 out.plan = self.last_plan
         else:
             self._follower(t_ns, out)
@@ -149,9 +152,16 @@ class AgentCore:
                 out.mode, out.f = "rotor", self._rotor_thrusts(est, cmd)
         if out.plan is not None:
             self.plan_seq += 1
-        if (t_ns // self.tick_ns) % self.status_every == 0:
+        if self._is_due("status", t_ns, self.status_ns):
             out.status = self._status(t_ns)
         return out
+
+    def _is_due(self, what: str, t_ns: int, period_ns: int) -> bool:
+        """True once per period, at the first tick at or after the due time (on the period's grid)."""
+        if t_ns < self._due[what]:
+            return False
+        self._due[what] = (t_ns // period_ns + 1) * period_ns
+        return True
 
     def _rotor_thrusts(self, est: StateEstimate, cmd) -> np.ndarray:
         """Rotor mode: the whole of eq. (2) in the agent, at the state rate (slower; for study)."""
@@ -190,7 +200,7 @@ class AgentCore:
                                                         "weights": {str(k): v for k, v in ev.weights.items()}}))
             if ev.kind == "isolated" and not self.failed:
                 self.fsm.command_hover(t_ns, "no neighbour left")
-        if self.failed or t_ns < self.track_start_ns or t_ns % self.replan_ns != 0:
+        if self.failed or t_ns < self.track_start_ns or not self._is_due("replan", t_ns, self.replan_ns):
             return
         if self.neighbours.isolated:
             return

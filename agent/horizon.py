@@ -41,6 +41,7 @@ faster at a = 5 but leaves a larger residual at 4 s for smaller a. tests/test_ho
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -155,21 +156,23 @@ class RecedingHorizonPlanner:
 
     def _tables_for(self, plans: list[PiecewisePolynomial], n1: int):
         """Derivative-coefficient tables of the plans, stacked: (M, n1, (k+1)·4) over all their M
-        segments, entry [s, p, r·4 + a] multiplying τ^p in derivative r of axis a on segment s; plus
-        each plan's first row in the stack and the stacked segment start times (s).
+        segments, entry [s, p, r·4 + a] multiplying τ^p in derivative r of axis a on segment s; with
+        each plan's first row in the stack (J, 1), the stacked segment start times (M,) and each plan's
+        interior knots (J, m_max − 1, padded with +inf) for the segment lookup.
 
         Cached while the same plan objects are in use (a neighbour's plan is used until it sends the
         next one; the leader's re-broadcasts repeat).
         """
-        key = tuple(id(p) for p in plans)
         hit = self._stack
-        if hit is not None and hit[0] == key and hit[1] == n1 and all(a is b for a, b in zip(hit[2], plans,
-                                                                                              strict=True)):
-            return hit[3], hit[4], hit[5]
+        if hit is not None and hit[0] == n1 and len(hit[1]) == len(plans) and all(
+                a is b for a, b in zip(hit[1], plans, strict=True)):
+            return hit[2]
         K = self._k + 1
         falls = _falls(K, n1)
         tables, firsts, starts, row = [], [], [], 0
-        for plan in plans:
+        m_max = max(p.n_segments for p in plans)
+        inner = np.full((len(plans), max(m_max - 1, 1)), np.inf)
+        for i, plan in enumerate(plans):
             c = plan.coeffs
             m, _, npl = c.shape
             table = np.zeros((m, n1, K, AXES))
@@ -177,19 +180,19 @@ class RecedingHorizonPlanner:
                 table[:, : npl - r, r, :] = (c[:, :, r:] * falls[r, : npl - r]).transpose(0, 2, 1)
             tables.append(table.reshape(m, n1, K * AXES))
             starts.append(plan.knots_s[:-1])
+            inner[i, : m - 1] = plan.knots_s[1:-1]
             firsts.append(row)
             row += m
-        stack = np.concatenate(tables) if len(tables) > 1 else tables[0]
-        seg_start = np.concatenate(starts)
-        self._stack = (key, n1, tuple(plans), stack, firsts, seg_start)
-        return stack, firsts, seg_start
+        out = (np.concatenate(tables), np.array(firsts)[:, None], np.concatenate(starts), inner[:, None, :])
+        self._stack = (n1, tuple(plans), out)
+        return out
 
     def _desired_samples(self, t_ns: int, offsets_s: np.ndarray, plans, weights, shape_to, own_yaw):
         """x_d and its derivatives 0..k at t_ns + offsets (ascending): (P, k+1, 4), eq. (5), sign fixed.
 
         One batch for all neighbours: locate each sample's segment, raise the local times to every
         power once, and one product with the plans' (cached) derivative-coefficient tables gives every
-        derivative of every axis at every sample.
+        derivative of every axis at every sample. (Few, larger numpy calls: each costs ~1 µs.)
         """
         used = [(j, float(c)) for j, c in weights.items() if c > 0.0 and j in plans]
         if not used:
@@ -201,7 +204,7 @@ class RecedingHorizonPlanner:
         n_p, n_j = offsets_s.size, len(used)
         K = self._k + 1
         n1 = max(p.coeffs.shape[2] for p in ps)
-        stack, firsts, seg_start = self._tables_for(ps, n1)
+        stack, firsts, seg_start, inner = self._tables_for(ps, n1)
         t_ns = int(t_ns)
         bases = [(t_ns - p.t0_ns) * 1e-9 for p in ps]
         ends = [p.duration_s for p in ps]
@@ -213,31 +216,29 @@ class RecedingHorizonPlanner:
             e_col = np.array(ends)[:, None]
             outside = (t_rel < 0.0) | (t_rel > e_col)
             t_rel = np.minimum(np.maximum(t_rel, 0.0), e_col)
-        segs = np.empty((n_j, n_p), dtype=np.intp)
-        for row, p in enumerate(ps):
-            m = p.n_segments
-            if m == 1:
-                segs[row] = firsts[row]
-            else:
-                segs[row] = np.minimum(np.searchsorted(p.knots_s, t_rel[row], side="right") - 1, m - 1)
-                segs[row] += firsts[row]
-        segs = segs.reshape(-1)
+        # Segment of each sample: the number of interior knots at or before it (t_rel is in [0, end]).
+        segs = ((t_rel[:, :, None] >= inner).sum(axis=2) + firsts).reshape(-1)
+        t_flat = t_rel.reshape(-1)
         pw = np.empty((n_j * n_p, n1))
         pw[:, 0] = 1.0
-        pw[:, 1:] = (t_rel.reshape(-1) - seg_start[segs])[:, None]
+        pw[:, 1:] = (t_flat - seg_start[segs])[:, None]
         np.multiply.accumulate(pw, axis=1, out=pw)  # τ^p
-        vals = np.matmul(pw[:, None, :], stack[segs])[:, 0, :].reshape(n_j, n_p, K * AXES)
+        vals = np.matmul(pw[:, None, :], stack[segs]).reshape(n_j, n_p * K * AXES)
         if outside is not None:
-            vals[:, :, AXES:][outside] = 0.0
+            vals.reshape(n_j, n_p, K * AXES)[:, :, AXES:][outside] = 0.0
         # Renormalise in case the given weights do not sum to 1 over the neighbours with plans.
-        w = np.array([c for _, c in used])
-        w /= w.sum()
-        shapes = np.array([np.asarray(shape_to[j], dtype=float).reshape(AXES) for j, _ in used])
-        # One 2π shift per neighbour, chosen at the first sample, keeps its yaw term continuous.
-        turns = np.round((vals[:, 0, 3] - shapes[:, 3] - own_yaw) / (2.0 * np.pi))
-        shapes[:, 3] += 2.0 * np.pi * turns
-        acc = (w @ vals.reshape(n_j, -1)).reshape(n_p, K, AXES)
-        acc[:, 0, :] -= w @ shapes
+        w_sum = sum(c for _, c in used)
+        w = [c / w_sum for _, c in used]
+        yaw0 = vals[:, 3].tolist()
+        shift = [0.0] * AXES
+        for (j, _), wj, y0 in zip(used, w, yaw0, strict=True):
+            s = np.asarray(shape_to[j], dtype=float).reshape(AXES).tolist()
+            # One 2π shift per neighbour, chosen at the first sample, keeps its yaw term continuous.
+            s[3] += 2.0 * math.pi * round((y0 - s[3] - own_yaw) / (2.0 * math.pi))
+            for a in range(AXES):
+                shift[a] += wj * s[a]
+        acc = (np.array(w) @ vals).reshape(n_p, K, AXES)
+        acc[:, 0, :] -= shift
         return acc
 
     def desired(

@@ -28,10 +28,7 @@ from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, en
 from wire.scenario import Scenario, load_scenario
 from wire.transport import Endpoints, declare_alive, open_session, watch_alive
 
-__all__ = ["AgentProcessConfig", "main", "cli", "CLOCK_OFFSET_WARN_MS"]
-
-# Beyond this, plans from neighbours are mistimed enough to show in the shape error (1 cm at 1 m/s).
-CLOCK_OFFSET_WARN_MS = 10.0
+__all__ = ["AgentProcessConfig", "main", "cli"]
 
 
 @dataclass(frozen=True)
@@ -117,14 +114,16 @@ class _Agent:
         transport latency (the paper assumes synchronised clocks; we measure how far off they are)."""
         if not self.epoch_ns:
             return
-        off_ms = ((wall_ns - self.epoch_ns) - t_ns) * 1e-6
-        self.offsets_ms.append(off_ms)
-        del self.offsets_ms[:-500]
-        if abs(off_ms) > CLOCK_OFFSET_WARN_MS and time.monotonic() - self._offset_warned > 5.0:
+        self.offsets_ms.append(((wall_ns - self.epoch_ns) - t_ns) * 1e-6)
+        del self.offsets_ms[:-100]
+        # The smallest of the last 100 strips queueing delay: clock difference + minimum latency.
+        off_ms = min(self.offsets_ms, key=abs)
+        bound = self.s.fleet.clock_offset_warn_ms
+        if len(self.offsets_ms) >= 20 and abs(off_ms) > bound and time.monotonic() - self._offset_warned > 5.0:
             self._offset_warned = time.monotonic()
-            self.events.emit(t_ns, "clock_offset", offset_ms=off_ms, bound_ms=CLOCK_OFFSET_WARN_MS)
+            self.events.emit(t_ns, "clock_offset", offset_ms=off_ms, bound_ms=bound)
             self.log.warning("clock offset against the world %.1f ms (bound %.0f ms): synchronise clocks "
-                             "(chrony/PTP)", off_ms, CLOCK_OFFSET_WARN_MS)
+                             "(chrony/PTP)", off_ms, bound)
 
     def _inputs_complete(self, t_ns: int) -> bool:
         if not self.lockstep or self.core.is_leader:
@@ -162,7 +161,7 @@ class _Agent:
         if out.status is not None:
             st = out.status
             if self.offsets_ms:
-                st["figures"]["clock_offset_ms"] = float(np.median(self.offsets_ms))
+                st["figures"]["clock_offset_ms"] = float(min(self.offsets_ms, key=abs))
             self.pub_status.put(Status(id=self.id, t_ns=t_ns, mode=st["mode"], weights=st["weights"],
                                        ages=st["ages"], figures=st["figures"]).to_bytes())
         if self.core.has_vehicle:

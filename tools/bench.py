@@ -52,6 +52,9 @@ def bench_lockstep(scenario: Path, overrides: Sequence[str] = ()) -> dict[str, f
             "plan_bytes_median": {k: r.get("plan_bytes", {}).get("median") for k, r in robots.items()}}
 
 
+_ALL = {"minsnap", "horizon", "se3", "world", "lockstep", "formation", "deploy", "netem"}
+
+
 def _f(x: object) -> str:
     return f"{x:.2f}" if isinstance(x, float) else str(x)
 
@@ -59,10 +62,10 @@ def _f(x: object) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formflight bench", description=__doc__.splitlines()[0])
     ap.add_argument("--only", action="append", default=[],
-                    choices=["minsnap", "horizon", "se3", "world", "lockstep", "formation"], help="run only these")
+                    choices=sorted(_ALL), help="run only these")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     a = ap.parse_args(argv)
-    want = set(a.only) or {"minsnap", "horizon", "se3", "world", "lockstep", "formation"}
+    want = set(a.only) or _ALL
     res: dict[str, object] = {}
 
     def show(name: str, value: object) -> None:
@@ -102,6 +105,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         show("CPU per agent (% of a core)", {k: _f(100 * v / (r["wall_s"] or 1)) for k, v in cpu.items()})
         show("CPU per agent per fleet s", {k: _f(v / fleet) for k, v in cpu.items()})
         show("plan bytes (median)", f"{r['plan_bytes_median']}  (target ≤ 300 B per follower plan)")
+    if "deploy" in want:
+        from tools.router import bench_deploy
+
+        show("plan latency via router", bench_deploy())
+    if "netem" in want:
+        try:
+            from netem.process import bench_netem
+        except ImportError as e:
+            show("netem", f"unavailable: {e}")
+        else:
+            show("netem", bench_netem())
     if a.json:
-        print(json.dumps(res))
+        print(json.dumps(res, default=str))
     return 0

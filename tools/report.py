@@ -111,11 +111,18 @@ def _load_trial(folder: Path, study: str, name: str | None = None) -> Trial:
     mcap = folder / "run.mcap"
     if not mcap.exists():
         raise FileNotFoundError(f"{folder}: no run.mcap")
-    sj = folder / "scenario.json"
-    if not sj.exists():
-        raise FileNotFoundError(f"{folder}: no scenario.json (the launcher writes it before the run starts)")
-    scen = parse_scenario(json.loads(sj.read_text()), source=str(sj))
-    return Trial(name or folder.name, study, folder, scen, RunData(mcap))
+    run = RunData(mcap)
+    # The world records the resolved scenario in its run_start event; scenario.json is the fallback
+    # for runs recorded before it did.
+    start = next((e for e in run.events if e.get("kind") == "run_start" and "scenario" in e.get("details", {})), None)
+    if start is not None:
+        scen = parse_scenario(start["details"]["scenario"], source=str(mcap))
+    else:
+        sj = folder / "scenario.json"
+        if not sj.exists():
+            raise FileNotFoundError(f"{folder}: neither a run_start scenario in run.mcap nor scenario.json")
+        scen = parse_scenario(json.loads(sj.read_text()), source=str(sj))
+    return Trial(name or folder.name, study, folder, scen, run)
 
 
 def _infer_kind(trials: list[Trial]) -> str:

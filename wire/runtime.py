@@ -160,7 +160,8 @@ def add_process_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    ap.add_argument("--mode", default="peer", choices=["peer", "client"])
+    ap.add_argument("--mode", default=None, choices=["peer", "client"],
+                    help="Zenoh mode (default: the --zenoh-config file's, else peer)")
     ap.add_argument("--zenoh-config", default=None, help="a Zenoh JSON5 config file")
     ap.add_argument("--log-level", default="INFO")
 

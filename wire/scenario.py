@@ -60,6 +60,7 @@ class FleetConfig:
     seed: int = 0
     lockstep_timeout_s: float = 2.0
     progress: bool = True
+    clock_offset_warn_ms: float = 10.0  # realtime: warn when an agent's clock is further off the world's
 
     def _check(self, p: str) -> None:
         _one_of(f"{p}.clock", self.clock, ("lockstep", "realtime"))
@@ -68,6 +69,7 @@ class FleetConfig:
         if self.duration_s is not None:
             _positive(f"{p}.duration_s", self.duration_s)
         _positive(f"{p}.lockstep_timeout_s", self.lockstep_timeout_s)
+        _positive(f"{p}.clock_offset_warn_ms", self.clock_offset_warn_ms)
         if self.seed < 0:
             raise ScenarioError(f"{p}.seed: must be >= 0, got {self.seed}")
 

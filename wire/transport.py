@@ -43,17 +43,18 @@ _LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 class Endpoints:
     """Where a process's session connects and listens (Zenoh locators such as ``tcp/host:port``).
 
-    ``mode`` is the Zenoh mode (``peer`` | ``client`` | ``router``); ``config_file`` is an optional
-    JSON5 Zenoh config used as the base, which the fields given here override.
+    ``mode`` is the Zenoh mode (``peer`` | ``client`` | ``router``; None: the config file's mode, or
+    peer without one); ``config_file`` is an optional JSON5 Zenoh config used as the base, which the
+    fields given here override.
     """
 
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    mode: str = "peer"
+    mode: str | None = None
     config_file: str | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in _MODES:
+        if self.mode is not None and self.mode not in _MODES:
             raise ValueError(f"Endpoints.mode must be one of {_MODES}, got {self.mode!r}")
         # Accept lists from callers, keep the dataclass hashable.
         object.__setattr__(self, "connect", tuple(self.connect))
@@ -83,13 +84,15 @@ def zenoh_config(ep: Endpoints) -> zenoh.Config:
     ``tcp/127.0.0.1:0``, so the locators that gossip advertises are ones the other peers reach.
     """
     config = zenoh.Config.from_file(ep.config_file) if ep.config_file else zenoh.Config()
-    config.insert_json5("mode", json.dumps(ep.mode))
+    if ep.mode is not None or ep.config_file is None:
+        config.insert_json5("mode", json.dumps(ep.mode or "peer"))
+    mode = ep.mode or json.loads(config.get_json("mode") or '"peer"') or "peer"
     if ep.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
     if ep.listen:
         config.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
     elif (
-        ep.mode == "peer"
+        mode == "peer"
         and ep.config_file is None
         and ep.connect
         and all(_is_loopback(c) for c in ep.connect)

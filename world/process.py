@@ -154,7 +154,8 @@ class _World:
         n_ticks = int(s.duration_ns // self.tick_ns)
         lockstep = s.fleet.clock == "lockstep"
         epoch_ns = time.time_ns()
-        self.events.emit(0, "run_start", clock=s.fleet.clock, ticks=n_ticks, epoch_ns=epoch_ns)
+        # The resolved scenario goes into the log itself, so a report needs nothing but the MCAP.
+        self.events.emit(0, "run_start", clock=s.fleet.clock, ticks=n_ticks, epoch_ns=epoch_ns, scenario=s.to_dict())
         wall0 = time.perf_counter()
         for tick in range(n_ticks + 1):
             if self.stop.is_set():
