@@ -23,6 +23,9 @@ Formulation (why it is cheap):
   fixed matrix times the samples of x_d, so ``a = P · X_d + G · d``: each replan is sampling the
   neighbours' plans and two small matrix products. The inverse is folded with the conversion from
   scaled to seconds coefficients, so ``P`` yields the plan's coefficients directly.
+- Sampling the neighbours' plans is one batch for all neighbours (few, larger numpy calls: each
+  costs ~1 µs whatever its size): the segment of every sample, one Vandermonde row per sample, and
+  one batched product with the gathered segment coefficients give every derivative of every axis.
 
 Yaw: each neighbour's yaw term ψ_j − s_ij,ψ is unwrapped, by a single multiple of 2π over the whole
 horizon (so it stays continuous), to within π of the follower's own current yaw before averaging —
@@ -97,11 +100,18 @@ class HorizonConfig:
 
 
 @lru_cache(maxsize=16)
-def _falls(K: int, n1: int) -> np.ndarray:
-    """falls[r, p] = (p + r)!/p!: coefficient p of the r-th derivative comes from power p + r."""
-    out = np.array([[factorial(p + r) // factorial(p) for p in range(n1)] for r in range(K)], dtype=float)
-    out.setflags(write=False)
-    return out
+def _derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index and factor tables with d^r/dτ^r τ^p = fall[r, p] · τ^idx[r, p] (fall = 0 where p < r)."""
+    p = np.arange(n1)
+    idx = np.zeros((up_to + 1, n1), dtype=np.intp)
+    fall = np.zeros((up_to + 1, n1))
+    for r in range(up_to + 1):
+        ok = p >= r
+        idx[r, ok] = p[ok] - r
+        fall[r, ok] = [factorial(i) // factorial(i - r) for i in p[ok]]
+    idx.setflags(write=False)
+    fall.setflags(write=False)
+    return idx, fall
 
 
 class RecedingHorizonPlanner:
@@ -149,41 +159,36 @@ class RecedingHorizonPlanner:
         self._hess, self._amat, self._lin = hess, amat, lin
         self._kkt_cond = float(np.linalg.cond(kkt))
         self._offsets = np.concatenate([[0.0], self._nodes_s])
-        self._stack: tuple | None = None  # the neighbours' stacked coefficient tables, see _tables_for
+        self._stack: tuple | None = None  # the neighbours' stacked coefficients, see _tables_for
         self.last_solve_s = 0.0
 
     # -- desired state ---------------------------------------------------------------------------------
 
-    def _tables_for(self, plans: list[PiecewisePolynomial], n1: int):
-        """Derivative-coefficient tables of the plans, stacked: (M, n1, (k+1)·4) over all their M
-        segments, entry [s, p, r·4 + a] multiplying τ^p in derivative r of axis a on segment s; with
-        each plan's first row in the stack (J, 1), the stacked segment start times (M,) and each plan's
-        interior knots (J, m_max − 1, padded with +inf) for the segment lookup.
+    def _basis(self, n1: int) -> tuple[np.ndarray, np.ndarray]:
+        return _derivative_basis(n1, self._k)
 
-        Cached while the same plan objects are in use (a neighbour's plan is used until it sends the
-        next one; the leader's re-broadcasts repeat).
+    def _tables_for(self, plans: list[PiecewisePolynomial], n1: int):
+        """The plans' coefficients stacked over all their M segments, (M, 4, n1) (zero-padded to the
+        highest degree); each plan's first row in the stack (J, 1); the stacked segment start times
+        (M,); each plan's interior knots (J, 1, m_max − 1), padded with +inf, for the segment lookup.
+
+        Cheap to build (a few concatenations, so a fresh plan from every neighbour at every replan
+        costs no more); kept while the same plan objects are passed again.
         """
         hit = self._stack
         if hit is not None and hit[0] == n1 and len(hit[1]) == len(plans) and all(
                 a is b for a, b in zip(hit[1], plans, strict=True)):
             return hit[2]
-        K = self._k + 1
-        falls = _falls(K, n1)
-        tables, firsts, starts, row = [], [], [], 0
         m_max = max(p.n_segments for p in plans)
-        inner = np.full((len(plans), max(m_max - 1, 1)), np.inf)
+        inner = np.full((len(plans), 1, max(m_max - 1, 1)), np.inf)
+        firsts, row = [], 0
         for i, plan in enumerate(plans):
-            c = plan.coeffs
-            m, _, npl = c.shape
-            table = np.zeros((m, n1, K, AXES))
-            for r in range(min(K, npl)):
-                table[:, : npl - r, r, :] = (c[:, :, r:] * falls[r, : npl - r]).transpose(0, 2, 1)
-            tables.append(table.reshape(m, n1, K * AXES))
-            starts.append(plan.knots_s[:-1])
-            inner[i, : m - 1] = plan.knots_s[1:-1]
+            inner[i, 0, : plan.n_segments - 1] = plan.knots_s[1:-1]
             firsts.append(row)
-            row += m
-        out = (np.concatenate(tables), np.array(firsts)[:, None], np.concatenate(starts), inner[:, None, :])
+            row += plan.n_segments
+        cs = [p.coeffs if p.coeffs.shape[2] == n1 else np.pad(p.coeffs, ((0, 0), (0, 0), (0, n1 - p.coeffs.shape[2])))
+              for p in plans]
+        out = (np.concatenate(cs), np.array(firsts)[:, None], np.concatenate([p.knots_s[:-1] for p in plans]), inner)
         self._stack = (n1, tuple(plans), out)
         return out
 
@@ -191,8 +196,8 @@ class RecedingHorizonPlanner:
         """x_d and its derivatives 0..k at t_ns + offsets (ascending): (P, k+1, 4), eq. (5), sign fixed.
 
         One batch for all neighbours: locate each sample's segment, raise the local times to every
-        power once, and one product with the plans' (cached) derivative-coefficient tables gives every
-        derivative of every axis at every sample. (Few, larger numpy calls: each costs ~1 µs.)
+        power once, and one batched product with the plans' coefficients gives every derivative of every
+        axis at every sample. (Few, larger numpy calls: each costs ~1 µs.)
         """
         used = [(j, float(c)) for j, c in weights.items() if c > 0.0 and j in plans]
         if not used:
@@ -223,7 +228,9 @@ class RecedingHorizonPlanner:
         pw[:, 0] = 1.0
         pw[:, 1:] = (t_flat - seg_start[segs])[:, None]
         np.multiply.accumulate(pw, axis=1, out=pw)  # τ^p
-        vals = np.matmul(pw[:, None, :], stack[segs]).reshape(n_j, n_p * K * AXES)
+        idx, fall = self._basis(n1)
+        basis = pw[:, idx] * fall  # (J·P, k+1, n1): every derivative of every power of τ
+        vals = np.matmul(basis, stack[segs].transpose(0, 2, 1)).reshape(n_j, n_p * K * AXES)
         if outside is not None:
             vals.reshape(n_j, n_p, K * AXES)[:, :, AXES:][outside] = 0.0
         # Renormalise in case the given weights do not sum to 1 over the neighbours with plans.
@@ -350,8 +357,10 @@ def _bench_plans(rng: np.random.Generator, n_plans: int, t0_ns: int) -> dict[int
 def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int = 0) -> dict[str, float]:
     """Time :meth:`RecedingHorizonPlanner.update` against 3 neighbours (4-segment degree-7 plans).
 
-    Returns ``{"p50_us", "p99_us", "mean_us", "max_us", "n"}`` (µs per call; the time includes building
-    the returned PiecewisePolynomial). Nothing is cached per plan, so fresh plans cost the same.
+    Returns ``{"p50_us", "p99_us", "mean_us", "max_us", "n", "fresh_p50_us", "fresh_p99_us"}`` (µs per
+    call; the time includes building the returned PiecewisePolynomial). The first figures reuse the
+    same plan objects (as between two arrivals of a neighbour's plan: the coefficient tables are
+    cached); ``fresh_*`` give every call new plan objects (a new plan from every neighbour each replan).
     """
     rng = np.random.default_rng(seed)
     planner = RecedingHorizonPlanner(config)
@@ -367,10 +376,19 @@ def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int =
         t0 = time.perf_counter_ns()
         planner.update(t_c, initial, plans, weights, shape_to)
         times[i] = (time.perf_counter_ns() - t0) * 1e-3
+    fresh = np.empty(n)
+    for i in range(n):
+        t_c = (i % 20) * 50_000_000
+        new = {j: PiecewisePolynomial(p.t0_ns, p.durations_s, p.coeffs) for j, p in plans.items()}
+        t0 = time.perf_counter_ns()
+        planner.update(t_c, initial, new, weights, shape_to)
+        fresh[i] = (time.perf_counter_ns() - t0) * 1e-3
     return {
         "p50_us": float(np.percentile(times, 50)),
         "p99_us": float(np.percentile(times, 99)),
         "mean_us": float(times.mean()),
         "max_us": float(times.max()),
         "n": float(n),
+        "fresh_p50_us": float(np.percentile(fresh, 50)),
+        "fresh_p99_us": float(np.percentile(fresh, 99)),
     }

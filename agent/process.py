@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from agent.core import AgentCore, StateEstimate
 from wire.keys import Keys, parse_key
@@ -27,6 +28,8 @@ from wire.messages import Clock, Command, Plan, State, Status
 from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
 from wire.scenario import Scenario, load_scenario
 from wire.transport import Endpoints, declare_alive, open_session, watch_alive
+
+_BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
 __all__ = ["AgentProcessConfig", "main", "cli"]
 
@@ -58,11 +61,11 @@ class _Agent:
             subs.append(self.keys.ack("netem") if self.via_netem else self.keys.prefix + "/cmd/*")
             if not self.via_netem:
                 subs.append(self.keys.prefix + "/ack/agent/*")
-        self.subs = [session.declare_subscriber(k, self.inbox.callback) for k in subs]
-        self.pub_plan = session.declare_publisher(self.keys.plan(self.id))
-        self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id))
-        self.pub_ack = session.declare_publisher(self.keys.ack(f"agent/{self.id}"))
-        self.pub_status = session.declare_publisher(self.keys.status(self.id))
+        self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in subs]
+        self.pub_plan = session.declare_publisher(self.keys.plan(self.id), congestion_control=_BLOCK)
+        self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id), congestion_control=_BLOCK)
+        self.pub_ack = session.declare_publisher(self.keys.ack(f"agent/{self.id}"), congestion_control=_BLOCK)
+        self.pub_status = session.declare_publisher(self.keys.status(self.id), congestion_control=_BLOCK)
         self.alive: set[str] = set()
         self._lock = threading.Lock()
         self.watch = watch_alive(session, s.fleet.name, self._on_alive)

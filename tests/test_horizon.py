@@ -217,3 +217,28 @@ def test_bench_horizon_reports():
     out = bench_horizon(40)
     assert set(out) >= {"p50_us", "p99_us"}
     assert 0.0 < out["p50_us"] <= out["p99_us"] < 1e5
+
+
+def test_coefficient_table_cache_follows_the_plan_objects():
+    """Reusing, replacing or re-creating neighbour plans gives the same answer as a planner with no
+    history: the cached tables are keyed by plan identity and dropped when a plan changes."""
+    rng = np.random.default_rng(11)
+
+    def plan(seed_shift):
+        c = rng.normal(scale=0.3, size=(3, 4, 8)) / np.arange(1, 9) ** 2
+        return PiecewisePolynomial(int(seed_shift), np.array([0.4, 0.6, 1.0]), c)
+
+    plans = {2: plan(0), 3: plan(100 * MS)}
+    weights, shape_to = {2: 0.6, 3: 0.4}, {2: rng.normal(size=4), 3: rng.normal(size=4)}
+    init = rng.normal(size=(4, 4))
+    warm = RecedingHorizonPlanner()
+    first = warm.update(200 * MS, init, plans, weights, shape_to).coeffs
+    again = warm.update(200 * MS, init, plans, weights, shape_to).coeffs
+    np.testing.assert_array_equal(first, again)
+    plans[3] = plan(150 * MS)  # neighbour 3 sent a new plan
+    got = warm.update(250 * MS, init, plans, weights, shape_to).coeffs
+    want = RecedingHorizonPlanner().update(250 * MS, init, plans, weights, shape_to).coeffs
+    np.testing.assert_array_equal(got, want)
+    assert np.abs(got - first).max() > 1e-3
+    copies = {j: PiecewisePolynomial(p.t0_ns, p.durations_s, p.coeffs) for j, p in plans.items()}
+    np.testing.assert_array_equal(warm.update(250 * MS, init, copies, weights, shape_to).coeffs, want)

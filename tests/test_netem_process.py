@@ -104,7 +104,8 @@ def _wait_run(proc, tmp_path: Path, name: str, timeout_s: float = 300) -> None:
 
 
 def _rx_sequence(mcap: Path) -> list[tuple[int, str]]:
-    return [(t, topic) for topic, t, _ in iter_messages(mcap, topic_glob="**/rx/*/plan/*")]
+    """(log_time, topic without the fleet prefix) of every delivery, in the file's log-time order."""
+    return [(t, topic.split("/", 2)[2]) for topic, t, _ in iter_messages(mcap, topic_glob="**/rx/*/plan/*")]
 
 
 def _netem_events(mcap: Path, kind: str) -> list[dict]:
@@ -279,8 +280,9 @@ def _link_counts(mcap: Path, end_ns: int) -> tuple[Counter, Counter]:
 @pytest.mark.timeout(240)
 def test_two_runs_with_the_same_seed_deliver_the_same_plans_at_the_same_ticks(children, tmp_path):
     sets = ["netem.success_prob=0.6", "leader.duration_s=4", "fleet.duration_s=7"]
-    # Both at once: lockstep must not depend on how busy the machine is.
-    runs = [_launch(children, tmp_path, name, sets) for name in ("a", "b")]
+    # Both at once: lockstep must not depend on how busy the machine is. Separate fleet names, so
+    # the two fleets cannot hear each other whatever the Zenoh scouting does (the seed is the same).
+    runs = [_launch(children, tmp_path, name, [*sets, f'fleet.name="det{name}"']) for name in ("a", "b")]
     for (_, proc), name in zip(runs, ("a", "b"), strict=True):
         _wait_run(proc, tmp_path, name)
     seq_a, seq_b = (_rx_sequence(out / "run.mcap") for out, _ in runs)

@@ -84,6 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         r = bench_horizon()
         show("formation QP (µs)", f"p50 {r['p50_us']:.0f}  p99 {r['p99_us']:.0f}  (target p99 ≤ 200)")
+        if "fresh_p50_us" in r:
+            show("formation QP, fresh plans (µs)", f"p50 {r['fresh_p50_us']:.0f}  p99 {r['fresh_p99_us']:.0f}")
     if "se3" in want:
         r = bench_se3()
         show("SE(3) step (µs)", f"p50 {r['p50_us']:.0f}  p99 {r['p99_us']:.0f}")

@@ -40,7 +40,7 @@ class RunData:
             self.truth_t[i] = np.array([r[0] for r in rows], dtype=np.int64)
             self.truth_p[i] = np.array([r[1] for r in rows], dtype=float)
             self.truth_q[i] = np.array([r[2] for r in rows], dtype=float)
-        for topic, _t, payload in iter_messages(self.path, topic_glob="**/plan/*"):
+        for topic, _t, payload in iter_messages(self.path, topic_glob="*/*/plan/*"):
             i = int(topic.rsplit("/", 1)[1])
             try:
                 plan = Plan.from_bytes(payload, expect_id=i)
@@ -149,6 +149,14 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
             out["real_time_factor"] = d.get("rtf")
             out["world_dropped_messages"] = d.get("dropped", {})
             out["silent_ticks"] = d.get("silent_ticks", {})
+    for ev in run.events:
+        if ev.get("kind") == "netem_end":
+            links = ev.get("details", {}).get("links", [])
+            out["netem"] = {f"{lk['src']}->{lk['dst']}": {
+                "sent": lk["sent"], "delivered": lk["delivered"],
+                "delivered_ratio": lk["delivered"] / lk["sent"] if lk["sent"] else None,
+                "dropped": {k[8:]: v for k, v in lk.items() if k.startswith("dropped_")},
+                "delay_mean_ms": lk.get("delay_mean_ms")} for lk in links}
     out["events"] = {k: n for k, n in _count_kinds(run.events).items()}
     out["collisions"] = [ev.get("details", {}).get("robots") for ev in run.events if ev.get("kind") == "collision"]
     if scen.formation is not None:

@@ -9,7 +9,7 @@ extrapolated.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from math import factorial
 
 import numpy as np
@@ -67,20 +67,24 @@ class PiecewisePolynomial:
         c = np.asarray(self.coeffs, dtype=float)
         if c.ndim != 3 or c.shape[0] != d.shape[0] or c.shape[0] == 0:
             raise ValueError(f"coeffs must be (m, axes, n+1) with m = len(durations) > 0, got {c.shape}")
-        if not np.all(d > 0) or not np.all(np.isfinite(d)) or not np.all(np.isfinite(c)):
+        if not ((d > 0).all() and np.isfinite(d).all() and np.isfinite(c).all()):
             raise ValueError("durations must be positive and finite, coeffs finite")
         d.setflags(write=False)
         c.setflags(write=False)
         object.__setattr__(self, "t0_ns", int(self.t0_ns))
         object.__setattr__(self, "durations_s", d)
         object.__setattr__(self, "coeffs", c)
-        knots = np.concatenate([[0.0], np.cumsum(d)])
+        knots = np.empty(d.size + 1)
+        knots[0] = 0.0
+        np.cumsum(d, out=knots[1:])
         knots.setflags(write=False)
         object.__setattr__(self, "_knots_s", knots)
-        # Derivative coefficient tables, computed once: evaluation is then pure Horner.
-        object.__setattr__(
-            self, "_dcoeffs", tuple(derivative_coeffs(c, r) for r in range(MAX_DERIVATIVE + 1))
-        )
+
+    @cached_property
+    def _dcoeffs(self) -> tuple[np.ndarray, ...]:
+        """Derivative coefficient tables, built on first evaluation (plans are built at 20 Hz per
+        neighbour, and many are only ever sampled in value); evaluation is then pure Horner."""
+        return tuple(derivative_coeffs(self.coeffs, r) for r in range(MAX_DERIVATIVE + 1))
 
     @property
     def n_segments(self) -> int:

@@ -53,6 +53,15 @@ class Inbox:
             self._items.append(rec)
             self._cv.notify()
 
+    @property
+    def handler(self) -> Any:
+        """The handler to declare subscribers with: the callback runs on Zenoh's receiving thread
+        (``indirect=False``), so messages from several subscribers enter the inbox in link order —
+        the lockstep protocol relies on a plan arriving before its sender's done marker."""
+        import zenoh
+
+        return zenoh.handlers.Callback(self.callback, indirect=False)
+
     def wait(self, timeout_s: float | None) -> bool:
         """Block until something is queued (True) or the timeout passes (False)."""
         with self._cv:
@@ -75,7 +84,11 @@ class EventSink:
     """Publishes ``event/<source>`` messages and mirrors them to the log."""
 
     def __init__(self, session: Any, keys: Keys, source: str, log: logging.Logger) -> None:
-        self._pub = session.declare_publisher(keys.event(source)) if session is not None else None
+        self._pub = None
+        if session is not None:
+            import zenoh
+
+            self._pub = session.declare_publisher(keys.event(source), congestion_control=zenoh.CongestionControl.BLOCK)
         self.source, self.log = source, log
 
     def emit(self, t_ns: int, kind: str, **details: Any) -> None:

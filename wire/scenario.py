@@ -140,11 +140,11 @@ class FormationConfig:
     pairs: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
     confidence: Any = "equal"  # "equal" or an N×N matrix in robot-id order
     graph: Mapping[str, tuple[int, ...]] = field(default_factory=dict)  # who hears whom; all-to-all if empty
-    horizon_s: float = 1.5
+    horizon_s: float = 1.0
     replan_hz: float = 20.0
     failure_timeout_s: float = 1.0
     kappa: tuple[float, ...] = ()  # empty: the planner's defaults
-    degree: int = 7
+    degree: int = 9
     listen: str = "auto"  # "auto": rx/<me>/plan/* when [netem] exists, else plan/*; or "netem" / "direct"
 
     def _check(self, p: str) -> None:

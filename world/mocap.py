@@ -12,6 +12,10 @@ Defaults: 100 Hz like the paper's VICON; 0.2 mm position noise and 1 mrad attitu
 order of a well-calibrated VICON on a small vehicle); 5 ms latency (capture, processing and
 transport); 15 Hz filter cutoff, which keeps the differentiated velocity noise near 2 cm/s and
 body-rate noise near 0.1 rad/s while adding ≈ 10 ms of lag.
+
+Of two records with the same stamp (a teleport by ``WorldCore.set_state`` at the current instant)
+a sample reports the later one. Up to ``SCALAR_MAX_N`` vehicles are sampled in plain floats, beyond
+in numpy; both draw the same random numbers and agree to rounding.
 """
 
 from __future__ import annotations

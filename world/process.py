@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, State, Truth
@@ -28,6 +29,8 @@ from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, en
 from wire.scenario import Scenario, load_scenario
 from wire.transport import Endpoints, declare_alive, open_session, wait_alive, watch_alive
 from world.factory import build_core
+
+_BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
 __all__ = ["WorldProcessConfig", "main", "cli"]
 
@@ -55,11 +58,11 @@ class _World:
         self.events = EventSink(session, self.keys, "world", log)
         self.rejects = Rejects(self.events, log)
         self.inbox = Inbox()
-        self.subs = [session.declare_subscriber(self.keys.prefix + "/cmd/*", self.inbox.callback),
-                     session.declare_subscriber(self.keys.prefix + "/ack/agent/*", self.inbox.callback)]
-        self.pub_clock = session.declare_publisher(self.keys.clock)
-        self.pub_state = {i: session.declare_publisher(self.keys.state(i)) for i in self.ids}
-        self.pub_truth = {i: session.declare_publisher(self.keys.truth(i)) for i in self.ids}
+        self.subs = [session.declare_subscriber(self.keys.prefix + "/cmd/*", self.inbox.handler),
+                     session.declare_subscriber(self.keys.prefix + "/ack/agent/*", self.inbox.handler)]
+        self.pub_clock = session.declare_publisher(self.keys.clock, congestion_control=_BLOCK)
+        self.pub_state = {i: session.declare_publisher(self.keys.state(i), congestion_control=_BLOCK) for i in self.ids}
+        self.pub_truth = {i: session.declare_publisher(self.keys.truth(i), congestion_control=_BLOCK) for i in self.ids}
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self.watch = watch_alive(session, s.fleet.name, self._on_alive)
