@@ -140,7 +140,7 @@ class FormationConfig:
     pairs: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
     confidence: Any = "equal"  # "equal" or an N×N matrix in robot-id order
     graph: Mapping[str, tuple[int, ...]] = field(default_factory=dict)  # who hears whom; all-to-all if empty
-    horizon_s: float = 1.0
+    horizon_s: float = 1.5
     replan_hz: float = 20.0
     failure_timeout_s: float = 1.0
     kappa: tuple[float, ...] = ()  # empty: the planner's defaults
