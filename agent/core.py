@@ -83,9 +83,11 @@ class AgentCore:
         self.mixer_inv = np.linalg.inv(mixer_matrix(self.params.arm_m, self.params.yaw_coeff_m))
         sch = s.schedule
         self.track_start_ns = int(round(s.leader.start_s * _NS))
+        self.track_end_ns = int(round(s.track_end_s * _NS))
+        self.resume_pending = False
         self.fsm = FlightStateMachine(FlightSchedule(
             takeoff_at_ns=int(round(sch.takeoff_at_s * _NS)), takeoff_s=sch.takeoff_s, goto_s=sch.goto_s,
-            track_start_ns=self.track_start_ns, track_end_ns=int(round(s.track_end_s * _NS)),
+            track_start_ns=self.track_start_ns, track_end_ns=self.track_end_ns,
             hover_s=sch.hover_s, land_s=sch.land_s))
         self.solve_s: list[float] = []
         self.plan_seq = 0
@@ -199,7 +201,12 @@ class AgentCore:
             out.events.append((f"neighbour_{ev.kind}", {"neighbour": ev.neighbour,
                                                         "weights": {str(k): v for k, v in ev.weights.items()}}))
             if ev.kind == "isolated" and not self.failed:
-                self.fsm.command_hover(t_ns, "no neighbour left")
+                # Hover in place until a neighbour is heard again (then track again), or until the
+                # track window plus the scheduled hover is over (then land as planned).
+                hold_s = max(0.0, (self.track_end_ns - t_ns) * 1e-9) + self.s.schedule.hover_s
+                if self.fsm.command_hover(t_ns, "no neighbour left", hold_s=hold_s):
+                    self.last_plan = None  # the next plan starts from the hover reference
+                    self.resume_pending = True
         if self.failed or t_ns < self.track_start_ns or not self._is_due("replan", t_ns, self.replan_ns):
             return
         if self.neighbours.isolated:
@@ -211,6 +218,9 @@ class AgentCore:
         plan = self.horizon.update(t_ns, initial, self.neighbours.plans, self.neighbours.weights, self.shape_to)
         self.solve_s.append(self.horizon.last_solve_s)
         self.last_plan = plan
+        if self.resume_pending:
+            self.resume_pending = False
+            self.fsm.resume_track(t_ns, "neighbours heard again", plan)
         if self.transmitting:
             out.plan = plan
 

@@ -288,6 +288,17 @@ class FlightStateMachine:
         self._switch(t_ns, FlightPhase.HOVER, reason)
         return True
 
+    def resume_track(self, t_ns: int, reason: str, plan: PiecewisePolynomial) -> bool:
+        """Back from a commanded hover to tracking ``plan`` (a follower that hears its neighbours
+        again), unless the track window has ended. Returns whether the phase changed."""
+        s = self.schedule
+        if self._phase is not FlightPhase.HOVER or (s.track_end_ns is not None and t_ns >= s.track_end_ns):
+            return False
+        self._ref = self._last_plan = plan
+        self._phase_end_ns = None
+        self._switch(int(t_ns), FlightPhase.TRACK, reason)
+        return True
+
     def command_land(self, t_ns: int, reason: str) -> bool:
         """Land now from any airborne phase; from idle go straight to landed. Returns whether the
         phase changed."""

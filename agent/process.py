@@ -79,6 +79,7 @@ class _Agent:
         self.cmd_seq = 0
         self.ticks_run = 0
         self.epoch_ns = 0
+        self.clock_ns = 0  # the latest fleet time the world announced
         self.offsets_ms: list[float] = []
         self._offset_warned = 0.0
         self.stop = threading.Event()
@@ -88,13 +89,17 @@ class _Agent:
             (self.alive.add if alive else self.alive.discard)(name)
 
     def _handle(self, rec) -> None:
-        msg = decode(rec, self.rejects, now_ns=self.now_ns)
+        # The world's clock is the reference for "stamped far in the future": after a cut link the
+        # fleet may be far ahead of this agent's last tick, and that is not garbage.
+        is_clock = rec.key == self.keys.clock
+        msg = decode(rec, self.rejects, now_ns=None if is_clock else max(self.now_ns, self.clock_ns))
         if msg is None:
             return
         pk = parse_key(rec.key)
         if isinstance(msg, State):
             self.pending[msg.t_ns] = StateEstimate(msg.t_ns, msg.p, msg.v, msg.q, msg.w)
         elif pk.kind == "clock":
+            self.clock_ns = max(self.clock_ns, msg.t_ns)
             self.epoch_ns = msg.epoch_ns
             if not self.lockstep:
                 self._clock_offset(msg.t_ns, rec.wall_ns)

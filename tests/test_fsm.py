@@ -264,3 +264,20 @@ def test_schedule_validation():
         FlightSchedule(takeoff_at_ns=0, track_start_ns=S, takeoff_s=0.0)
     with pytest.raises(ValueError):
         FlightSchedule(takeoff_at_ns=0, track_start_ns=S, track_end_ns=0)
+
+
+def test_resume_track_after_a_commanded_hover_but_not_after_the_track_window():
+    fsm = FlightStateMachine(FlightSchedule(takeoff_at_ns=0, track_start_ns=5 * S, track_end_ns=9 * S))
+    p = GROUND[:3]
+    for t in range(0, 6 * S, TICK):
+        fsm.update(t, p, 0.0, _plan(5 * S), START)
+    assert fsm.phase is Ph.TRACK
+    assert fsm.command_hover(6 * S, "no neighbour left", hold_s=math.inf)
+    for t in range(6 * S, 7 * S, TICK):
+        fsm.update(t, p, 0.0, None, START)
+    again = _plan(7 * S)
+    assert fsm.resume_track(7 * S, "neighbours heard again", again)
+    assert fsm.update(7 * S + TICK, p, 0.0, again, START) is again and fsm.phase is Ph.TRACK
+    assert fsm.command_hover(8 * S, "no neighbour left", hold_s=math.inf)
+    assert not fsm.resume_track(9 * S, "too late", _plan(9 * S)) and fsm.phase is Ph.HOVER
+    assert [e.new for e in fsm.pop_events()][-4:] == [Ph.TRACK, Ph.HOVER, Ph.TRACK, Ph.HOVER]
