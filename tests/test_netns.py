@@ -226,11 +226,9 @@ def test_formation_across_namespaces_realtime(children, tmp_path):
     gap = float(np.diff(sent).max())
     print(f"realtime: longest gap between the leader's plans {gap:.2f} s (rebroadcast every "
           f"{1 / scen.leader.rebroadcast_hz:.2f} s)", file=sys.stderr)
-    if not good and gap > 2.0 / scen.leader.rebroadcast_hz:
-        # Known (reported in docs/deploy.md): AgentCore gates rebroadcast/replan on exact ticks
-        # (t_ns % period == 0) while a realtime agent that falls behind skips to the newest state, so
-        # a busy host skips the leader's rebroadcasts and the followers lose it.
-        pytest.xfail(f"realtime: leader skipped its rebroadcast ticks (gap {gap:.2f} s); shape error {med}")
+    # Periodic work is due-time gated (agent/core.py): a realtime agent that falls behind and skips
+    # ticks still rebroadcasts and replans, so the leader's plans never pause for long.
+    assert gap < 3.0 / scen.leader.rebroadcast_hz, gap
     assert good, med
 
 
