@@ -237,7 +237,8 @@ def _print_summary(summ: dict) -> None:
     for pair, e in summ.get("shape_error", {}).items():
         pe = e.get("position_m", {})
         if pe:
-            print(f"pair {pair}: shape error RMS {pe['rms'] * 100:.2f} cm, max {pe['max'] * 100:.2f} cm", file=sys.stderr)
+            print(f"pair {pair}: shape error RMS {pe['rms'] * 100:.2f} cm, max {pe['max'] * 100:.2f} cm",
+                  file=sys.stderr)
     if "real_time_factor" in summ:
         print(f"real-time factor {summ['real_time_factor']:.2f} ({summ.get('wall_time_s', 0):.1f} s wall)",
               file=sys.stderr)
