@@ -688,7 +688,8 @@ def _failure_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> N
              f"[{1 / _SAME_RATE_RATIO:.2f}, {_SAME_RATE_RATIO:.2f}] or no decay to fit)")
     md.claim("The remaining robots detect the failure and drop its weight", "c_i2 → 0 after a long silence",
              ", ".join(f"robot {i}: {s:.2f} s" for i, s in sorted(det.items())) or "not detected",
-             "holds" if len(det) == len(remaining) else "does not hold")
+             # the leader's row is c_11 = 1: only the remaining followers have a weight to drop
+             "holds" if set(det) >= {i for i in remaining if i != fail.scen.leader_id} else "does not hold")
 
 
 def _single_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> None:
