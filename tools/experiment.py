@@ -181,7 +181,7 @@ def main(cfg: ExperimentConfig) -> int:
 def cli(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formflight experiment",
                                  description="run one of the paper's studies (Sect. 5), one run folder per trial")
-    ap.add_argument("name", help="speed | network | failure, or the path of an experiment TOML")
+    ap.add_argument("name", help="speed | network | failure | paper (all three), or the path of an experiment TOML")
     ap.add_argument("--out", required=True, help="experiment folder (one run folder per trial inside)")
     ap.add_argument("--trial", dest="only", action="append", default=[], help="run only this trial (repeatable)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -189,7 +189,18 @@ def cli(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="print the trials and their overrides, run nothing")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--log-level", default="WARNING")
+    ap.add_argument("--report", default=None, metavar="DIR",
+                    help="afterwards draw the figures into DIR and write DIR/../results.md (formflight report)")
     a = ap.parse_args(argv)
+    if a.name == "paper":
+        # The whole of Sect. 5 in one command: every study into OUT/<study>, then the report.
+        rest = [x for x in (argv if argv is not None else sys.argv[1:]) if x != "paper"]
+        rest = _drop_option(_drop_option(rest, "--out"), "--report")
+        for study in STUDIES[:3]:
+            rc = cli([study, "--out", str(Path(a.out) / study), *rest])
+            if rc != 0:
+                return rc
+        return _report(Path(a.out), a.report)
     try:
         exp = load_experiment(resolve_name(a.name))
         if a.overrides:  # check the extra overrides against every trial before anything runs
@@ -203,8 +214,30 @@ def cli(argv: Sequence[str] | None = None) -> int:
         for t in exp.trials:
             print(f"  {t.name}: {' '.join(t.overrides)}")
         return 0
-    return main(ExperimentConfig(exp, Path(a.out), tuple(a.only), tuple(a.overrides), not a.no_progress,
-                                 a.log_level))
+    rc = main(ExperimentConfig(exp, Path(a.out), tuple(a.only), tuple(a.overrides), not a.no_progress,
+                               a.log_level))
+    return rc if rc != 0 or a.report is None else _report(Path(a.out), a.report)
+
+
+def _drop_option(args: list[str], name: str) -> list[str]:
+    out, skip = [], False
+    for x in args:
+        if skip:
+            skip = False
+        elif x == name:
+            skip = True
+        elif not x.startswith(name + "="):
+            out.append(x)
+    return out
+
+
+def _report(source: Path, fig_dir: str | None) -> int:
+    if fig_dir is None:
+        return 0
+    from tools.report import cli as report_cli
+
+    d = Path(fig_dir)
+    return report_cli([str(source), "--out", str(d), "--markdown", str(d.parent / "results.md")])
 
 
 if __name__ == "__main__":

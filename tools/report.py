@@ -744,7 +744,9 @@ def main(cfg: ReportConfig) -> int:
     head = ["# formflight: the paper's Sect. 5, reproduced", "",
             f"Runs: {_run_dates(studies)} on {_machine()}.",
             f"Report drawn {time.strftime('%Y-%m-%d %H:%M')} from the runs' MCAP files"
-            + (f" by `{cfg.command}`" if cfg.command else "") + f"; source `{cfg.source}`.", "",
+            + (f" by `{cfg.command}`" if cfg.command else "") + f"; source `{cfg.source}`.",
+            "The whole reproduction (every trial, then this page and its figures) is one command: "
+            "`formflight experiment paper --out runs/paper --report docs/figures` (about 15 minutes on 2 cores).", "",
             "Tracking error: ‖p − p_d‖ in ℝ³ against the robot's own plan in force, over the track window. "
             "Shape error: ‖(p_j − p_i) − s_ij‖ from truth. τ: fit of A·exp(−t/τ) + C from the track start. "
             f"A trial breaks down when a robot's p95 tracking error exceeds {BREAKDOWN_P95_M * 100:g} cm, or on a "
