@@ -59,6 +59,8 @@ __all__ = [
     "DIRECTIONS",
     "DELAY_HIST_EDGES_MS",
     "PRESETS",
+    "VEHICLE_LINKS",
+    "vehicle_links_from_mapping",
     "LinkParams",
     "Outage",
     "Partition",
@@ -654,6 +656,26 @@ def _coerce_param(key: str, v: Any, path: str) -> Any:
     raise AssertionError(key)
 
 
+VEHICLE_LINKS = ("cmd", "state")
+
+
+def vehicle_links_from_mapping(d: Mapping[str, Any], path: str = "netem") -> dict[str, LinkParams]:
+    """The optional vehicle links of ``[netem.vehicle]``: ``cmd`` (agent → vehicle, the paper's ZigBee
+    command link) and ``state`` (mocap → agent). Each is a table of LinkParams keys over an ideal
+    link; an absent link is not impaired (the default). Bandwidth and queue are per robot's link."""
+    v = d.get("vehicle")
+    if v is None:
+        return {}
+    if not isinstance(v, Mapping):
+        raise ValueError(f"{path}.vehicle must be a table with cmd and/or state, got {type(v).__name__}")
+    out = {}
+    for k, item in v.items():
+        if k not in VEHICLE_LINKS:
+            raise ValueError(f"{path}.vehicle.{k} is not a known key (known: {list(VEHICLE_LINKS)})")
+        out[k] = link_params_from_mapping(item, f"{path}.vehicle.{k}")
+    return out
+
+
 def link_params_from_mapping(d: Mapping[str, Any], path: str = "netem",
                              base: LinkParams | None = None, extra_keys: Iterable[str] = ()) -> LinkParams:
     """LinkParams from ``d``'s LinkParams keys and optional ``preset``, over ``base`` (default LinkParams()).
@@ -731,7 +753,8 @@ def config_from_mapping(d: Mapping[str, Any], robot_ids: Iterable[int] | None = 
     unlimited. With ``robot_ids`` every robot named is checked against it.
     """
     ids = None if robot_ids is None else {int(r) for r in robot_ids}
-    default = link_params_from_mapping(d, path, extra_keys=("link", "outage", "partition", "neighbours"))
+    default = link_params_from_mapping(d, path, extra_keys=("link", "outage", "partition", "neighbours", "vehicle"))
+    vehicle_links_from_mapping(d, path)  # validated here; the world applies them (docs/netem.md)
 
     links: dict[tuple[int, int], LinkParams] = {}
     for k, item in enumerate(_table_list(d, "link", path)):

@@ -163,7 +163,12 @@ class Clock:
 
 @dataclass(frozen=True, eq=False)
 class State:
-    """``state/<i>``: the estimate agent i sees (mocap emulation). p (m), v (m/s), q [w,x,y,z], w (rad/s, body)."""
+    """``state/<i>``: the estimate agent i sees (mocap emulation). p (m), v (m/s), q [w,x,y,z], w (rad/s, body).
+
+    ``t_ns`` is the tick it is published for (the lockstep answer is stamped with it);
+    ``measured_ns``, when present, is when the estimate was taken — earlier than ``t_ns`` when an
+    impaired vehicle state link delivered an old sample (``[netem.vehicle.state]``).
+    """
 
     KIND: ClassVar[str] = "state"
     id: int
@@ -172,14 +177,18 @@ class State:
     v: np.ndarray
     q: np.ndarray
     w: np.ndarray
+    measured_ns: int | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         for f, n in (("p", 3), ("v", 3), ("q", 4), ("w", 3)):
             object.__setattr__(self, f, _frozen_array(getattr(self, f), (n,)))
 
     def _fields(self) -> dict[str, Any]:
-        return {"id": int(self.id), "t_ns": int(self.t_ns), "p": _vec(self.p), "v": _vec(self.v),
-                "q": _vec(self.q), "w": _vec(self.w)}
+        d = {"id": int(self.id), "t_ns": int(self.t_ns), "p": _vec(self.p), "v": _vec(self.v),
+             "q": _vec(self.q), "w": _vec(self.w)}
+        if self.measured_ns is not None:
+            d["measured_ns"] = int(self.measured_ns)
+        return d
 
     def to_bytes(self) -> bytes:
         return _pack(self._fields())
@@ -189,6 +198,8 @@ class State:
         r = _Reader(name, _unpack(name, data))
         vals = {"id": r.int("id", 1), "t_ns": r.int("t_ns", 0), "p": r.array("p", (3,)),
                 "v": r.array("v", (3,)), "q": r.quat("q"), "w": r.array("w", (3,))}
+        if "measured_ns" in r.d:
+            vals["measured_ns"] = r.int("measured_ns", 0)
         _check_sender(name, vals["id"], expect_id)
         return r, vals
 

@@ -29,6 +29,7 @@ from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, en
 from wire.scenario import Scenario, load_scenario
 from wire.transport import Endpoints, declare_alive, open_session, wait_alive, watch_alive
 from world.factory import build_core
+from world.vehicle_links import VehicleLinks
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
@@ -53,6 +54,7 @@ class _World:
         self.index = {rid: k for k, rid in enumerate(self.ids)}
         self.agent_names = {r.id: f"agent/{r.id}" for r in s.robot}
         self.core = build_core(s)
+        self.links = VehicleLinks.from_scenario(s, self.ids)
         self.tick_ns = int(round(1e9 / s.control.rate_hz))
         self.steps_per_tick = int(round(1000 / s.control.rate_hz))
         self.events = EventSink(session, self.keys, "world", log)
@@ -102,13 +104,31 @@ class _World:
                 continue  # stale or duplicated: commands are applied in order
             self.last_cmd_seq[msg.id] = msg.seq
             self.answered[msg.id] = max(self.answered.get(msg.id, -1), msg.t_ns)
-            k = self.index[msg.id]
-            if msg.mode == "attitude":
-                self.core.set_attitude_command(k, msg.thrust, msg.q_d, msg.w_d, t_ns)
-            elif msg.mode == "rotor":
-                self.core.set_rotor_command(k, msg.f, t_ns)
+            if self.links.cmd is not None:
+                # The command's arrival answers the tick; its content crosses the impaired link.
+                self.links.cmd.submit(t_ns, msg.id, rec.payload, key_suffix="cmd")
             else:
-                self.core.set_rotor_command(k, np.zeros(4), t_ns)
+                self._apply(msg, t_ns)
+
+    def _apply(self, msg: Command, t_ns: int) -> None:
+        k = self.index[msg.id]
+        if msg.mode == "attitude":
+            self.core.set_attitude_command(k, msg.thrust, msg.q_d, msg.w_d, t_ns)
+        elif msg.mode == "rotor":
+            self.core.set_rotor_command(k, msg.f, t_ns)
+        else:
+            self.core.set_rotor_command(k, np.zeros(4), t_ns)
+
+    def step_tick(self) -> None:
+        """Physics and firmware for one control period; with an impaired command link, commands are
+        applied at the 1 ms step they are delivered."""
+        if self.links.cmd is None:
+            self.core.step(self.steps_per_tick)
+            return
+        for _ in range(self.steps_per_tick):
+            for d in self.links.cmd.pop_due(self.core.t_ns):
+                self._apply(Command.from_bytes(d.payload), self.core.t_ns)
+            self.core.step(1)
 
     def publish(self, tick: int, t_ns: int, epoch_ns: int) -> None:
         self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
@@ -117,8 +137,11 @@ class _World:
             self.pub_truth[i].put(Truth(id=i, t_ns=t_ns, p=tr["p"][k], v=tr["v"][k], q=tr["q"][k],
                                         w=tr["w"][k], f=tr["f"][k]).to_bytes())
         p, v, q, w = self.core.mocap_sample()
-        for k, i in enumerate(self.ids):
-            self.pub_state[i].put(State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]).to_bytes())
+        states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(self.ids)]
+        if self.links.state is not None:
+            states = self.links.deliver_states(t_ns, states)
+        for st in states:
+            self.pub_state[st.id].put(st.to_bytes())
 
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)
@@ -176,11 +199,12 @@ class _World:
                 break
             if lockstep:
                 self.wait_answers(t_ns)
-            self.core.step(self.steps_per_tick)
+            self.step_tick()
             self._contacts(self.core.t_ns)
         wall = time.perf_counter() - wall0
         self.events.emit(self.core.t_ns, "run_end", wall_s=wall, rtf=s.duration_s / max(wall, 1e-9),
-                         dropped=dict(self.rejects.counts), silent_ticks=self.silent_ticks)
+                         dropped=dict(self.rejects.counts), silent_ticks=self.silent_ticks,
+                         vehicle_links=self.links.stats())
         self.log.info("run end: %.1f s fleet time in %.2f s wall (RTF %.2f)", s.duration_s, wall,
                       s.duration_s / max(wall, 1e-9))
         time.sleep(0.2)  # let the last messages leave before the session closes
