@@ -143,10 +143,9 @@ class PiecewisePolynomial:
             return np.stack([self.evaluate(t_ns, r) for r in range(up_to + 1)])
         if not 0 <= up_to <= MAX_DERIVATIVE:
             raise ValueError(f"up_to must be in 0..{MAX_DERIVATIVE}, got {up_to}")
-        # Scalar fast path (the 100 Hz control loop): locate the segment once, Horner per derivative.
+        # Scalar fast path (the 100 Hz control loop): locate the segment once.
         t_rel = (int(t_ns) - self.t0_ns) * 1e-9
         end = float(self._knots_s[-1])
-        out = np.zeros((up_to + 1, self.n_axes))
         if t_rel <= 0.0:
             k, tau = 0, 0.0
         elif t_rel >= end:
@@ -156,15 +155,24 @@ class PiecewisePolynomial:
             k = min(max(k, 0), self.n_segments - 1)
             tau = t_rel - float(self._knots_s[k])
         inside = 0.0 <= t_rel <= end
-        for r in range(up_to + 1):
-            if r > 0 and not inside:
-                break
-            c = self._dcoeffs[r][k]
-            acc = c[:, -1].copy()
-            for j in range(c.shape[1] - 2, -1, -1):
-                acc *= tau
-                acc += c[:, j]
-            out[r] = acc
+        # Horner's rule on every derivative at once: one (derivatives × axes) array per power.
+        c = self._dstack[k]
+        acc = c[: up_to + 1, :, -1].copy()
+        for j in range(c.shape[2] - 2, -1, -1):
+            acc *= tau
+            acc += c[: up_to + 1, :, j]
+        if not inside:
+            acc[1:] = 0.0  # held end value, zero derivatives: never extrapolated
+        return acc
+
+    @cached_property
+    def _dstack(self) -> np.ndarray:
+        """(m, MAX_DERIVATIVE+1, A, n+1): derivative r's coefficients, zero-padded to n+1 powers."""
+        m, a, n1 = self.coeffs.shape
+        out = np.zeros((m, MAX_DERIVATIVE + 1, a, n1))
+        for r, dc in enumerate(self._dcoeffs):
+            if r < n1:
+                out[:, r, :, : dc.shape[-1]] = dc
         return out
 
     def covers(self, t_ns: int) -> bool:

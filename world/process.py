@@ -132,16 +132,17 @@ class _World:
 
     def publish(self, tick: int, t_ns: int, epoch_ns: int) -> None:
         self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
-        tr = self.core.truth()
-        for k, i in enumerate(self.ids):
-            self.pub_truth[i].put(Truth(id=i, t_ns=t_ns, p=tr["p"][k], v=tr["v"][k], q=tr["q"][k],
-                                        w=tr["w"][k], f=tr["f"][k]).to_bytes())
         p, v, q, w = self.core.mocap_sample()
         states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(self.ids)]
         if self.links.state is not None:
             states = self.links.deliver_states(t_ns, states)
         for st in states:
             self.pub_state[st.id].put(st.to_bytes())
+        # Truth after the states: the agents compute while the recorder's copy goes out.
+        tr = self.core.truth()
+        for k, i in enumerate(self.ids):
+            self.pub_truth[i].put(Truth(id=i, t_ns=t_ns, p=tr["p"][k], v=tr["v"][k], q=tr["q"][k],
+                                        w=tr["w"][k], f=tr["f"][k]).to_bytes())
 
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)
