@@ -21,9 +21,10 @@ Command-timeout failsafe: a vehicle whose last command is older than ``cmd_timeo
 loop on v_z, and stops its motors once on the ground; a fresh command ends the failsafe. Before any
 command has ever arrived the motors are off.
 
-Implementation (speed, same maths): fleets of up to ``SCALAR_MAX_N`` vehicles run the tick in plain
-Python floats, one vehicle at a time (≈ 20 µs at N = 1, against ≈ 100 µs for ~80 numpy calls on
-tiny arrays); larger fleets run batched numpy. Both evaluate the same expressions in the same
+Implementation (speed, same maths): a single vehicle (``SCALAR_MAX_N`` = 1) runs the tick in plain
+Python floats (≈ 20 µs, against ≈ 100 µs for ~80 numpy calls on tiny arrays); every fleet runs
+batched numpy, with no per-vehicle Python loop on the hot path (plain floats would be faster up to
+≈ 8 vehicles, but would loop over them). Both evaluate the same expressions in the same
 order; they agree to rounding (tests/test_world.py). What the tick derives from the commands (modes,
 the earliest time a command can go stale, the motors-off mask, float copies) is recomputed only
 when a command arrives, so a tick with no stale command never builds a mask.
@@ -172,7 +173,7 @@ _CYC2 = np.array([2, 0, 1])
 # numpy call (~0.5–1 µs of overhead on a 3-vector) costs more than the arithmetic it performs, and the
 # whole tick is ~150 float operations. Larger fleets run the batched numpy path; both compute the same
 # expressions in the same order (tests/test_world.py checks they agree to 1e-12).
-SCALAR_MAX_N = 8
+SCALAR_MAX_N = 1  # the issue: no per-vehicle Python loop on the hot path — scalar only for one vehicle
 
 
 class Firmware:

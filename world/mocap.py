@@ -95,7 +95,7 @@ def _lowpass_alpha(cutoff_hz: float | None, dt_s: float) -> float:
 
 # Fleets up to this size are sampled in plain Python floats (the same operations in the same order
 # as the batched numpy path, which pays ~1 µs of overhead per call on arrays this small).
-SCALAR_MAX_N = 8
+SCALAR_MAX_N = 1  # the issue: no per-vehicle Python loop on the hot path — scalar only for one vehicle
 
 
 class MocapEmulator:
