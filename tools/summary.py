@@ -57,18 +57,10 @@ class RunData:
 
     def plan_in_force(self, i: int, t_ns: np.ndarray) -> np.ndarray:
         """Robot i's own planned position at each time: the latest plan it had sent by then."""
-        out = np.full((len(t_ns), 4), np.nan)
-        plans = self.plans.get(i, [])
-        if not plans:
-            return out
-        sent = np.array([p[0] for p in plans], dtype=np.int64)
-        which = np.searchsorted(sent, t_ns, side="right") - 1
-        for k in np.unique(which[which >= 0]):
-            m = which == k
-            out[m] = plans[k][1].evaluate(t_ns[m])
-        return out
+        return self.planned_derivative(i, t_ns, 0)
 
     def planned_derivative(self, i: int, t_ns: np.ndarray, r: int) -> np.ndarray:
+        """Derivative r of the plan in force at each time (NaN before robot i's first plan)."""
         out = np.full((len(t_ns), 4), np.nan)
         plans = self.plans.get(i, [])
         if not plans:
