@@ -206,11 +206,16 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formflight record", description="Record a fleet's messages to MCAP.")
-    p.add_argument("--fleet", required=True, help="fleet name (keys formflight/<fleet>/**)")
+    fleet = p.add_mutually_exclusive_group(required=True)
+    fleet.add_argument("--fleet", help="fleet name (keys formflight/<fleet>/**)")
+    fleet.add_argument("--scenario", help="take the fleet name from this scenario TOML (with any --set)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="scenario override (with --scenario)")
     p.add_argument("--out", required=True, type=Path, help="output .mcap path")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", default="peer", choices=("peer", "client", "router"), help="Zenoh mode")
+    p.add_argument("--mode", default=None, choices=("peer", "client", "router"),
+                   help="Zenoh mode (default: the --zenoh-config file's, else peer)")
     p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file to start from")
     return p
 
@@ -218,6 +223,14 @@ def _parser() -> argparse.ArgumentParser:
 def cli(argv: list[str] | None = None) -> int:
     """``formflight record``: run the recorder until SIGINT/SIGTERM, then finish the file; exit 0."""
     args = _parser().parse_args(argv)
+    if args.scenario is not None:
+        from wire.scenario import ScenarioError, load_scenario
+
+        try:
+            args.fleet = load_scenario(args.scenario, args.overrides).fleet.name
+        except ScenarioError as e:
+            print(f"formflight record: scenario refused: {e}", file=sys.stderr)
+            return 2
     config = RecorderConfig(
         fleet=args.fleet,
         out_path=args.out,
