@@ -24,6 +24,7 @@ from wire.formation import Shape, confidence_matrix, wrap_angle
 from wire.poly import PiecewisePolynomial
 from wire.scenario import Scenario
 from wire.vehicle import mixer_matrix
+from world.firmware import FirmwareGains
 
 __all__ = ["AgentCore", "TickOutput", "StateEstimate"]
 
@@ -81,6 +82,9 @@ class AgentCore:
             gains = PositionGains(k_r=s.control.k_r or gains.k_r, k_v=s.control.k_v or gains.k_v)
         self.controller = SE3PositionController(self.params, gains)
         self.mixer_inv = np.linalg.inv(mixer_matrix(self.params.arm_m, self.params.yaw_coeff_m))
+        # Rotor mode runs the firmware's attitude loop here, with the same gains on the agent's model.
+        self._att_kR, self._att_kW = FirmwareGains.with_overrides(s.world.k_R, s.world.k_Omega).absolute(
+            self.params.inertia_kgm2)
         sch = s.schedule
         self.track_start_ns = int(round(s.leader.start_s * _NS))
         self.track_end_ns = int(round(s.track_end_s * _NS))
@@ -168,8 +172,7 @@ class AgentCore:
     def _rotor_thrusts(self, est: StateEstimate, cmd) -> np.ndarray:
         """Rotor mode: the whole of eq. (2) in the agent, at the state rate (slower; for study)."""
         R, R_d = quat_to_rot(est.q), quat_to_rot(cmd.q_d)
-        J = self.params.inertia
-        kR, kW = np.array([450.0, 450.0, 72.0]) * np.diag(J), np.array([31.5, 31.5, 12.0]) * np.diag(J)
+        J, kR, kW = self.params.inertia, self._att_kR, self._att_kW
         M = -kR * attitude_error(R, R_d) - kW * rate_error(R, R_d, est.w, cmd.w_d) + np.cross(est.w, J @ est.w)
         f = self.mixer_inv @ np.concatenate([[cmd.thrust_n], M])
         return np.clip(f, 0.0, self.params.thrust_max_n)

@@ -13,7 +13,6 @@ agent acts on each state as it comes.
 from __future__ import annotations
 
 import argparse
-import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -25,9 +24,17 @@ import zenoh
 from agent.core import AgentCore, StateEstimate
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, Plan, State, Status
-from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
+from wire.runtime import (
+    EventSink,
+    Inbox,
+    Rejects,
+    add_process_args,
+    decode,
+    endpoints_from_args,
+    run_shell,
+)
 from wire.scenario import Scenario, load_scenario
-from wire.transport import Endpoints, declare_alive, open_session, watch_alive
+from wire.transport import Endpoints, declare_alive, watch_alive
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
@@ -223,12 +230,8 @@ class _Agent:
 
 
 def main(cfg: AgentProcessConfig) -> int:
-    log = setup_logging(f"agent{cfg.robot_id}", cfg.log_level)
-    with open_session(cfg.endpoints) as session:
-        a = _Agent(cfg, session, log)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: a.stop.set())
-        return a.run()
+    return run_shell(f"agent{cfg.robot_id}", cfg.log_level, cfg.endpoints,
+                     lambda session, log: _Agent(cfg, session, log))
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

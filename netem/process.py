@@ -65,6 +65,7 @@ from wire.runtime import (
     add_process_args,
     decode,
     endpoints_from_args,
+    run_shell,
     setup_logging,
 )
 from wire.scenario import Scenario, load_scenario
@@ -472,12 +473,7 @@ class _Netem:
 
 
 def main(cfg: NetemProcessConfig) -> int:
-    log = setup_logging("netem", cfg.log_level)
-    with open_session(cfg.endpoints) as session:
-        n = _Netem(cfg, session, log)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: n.stop.set())
-        return n.run()
+    return run_shell("netem", cfg.log_level, cfg.endpoints, lambda session, log: _Netem(cfg, session, log))
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

@@ -27,6 +27,7 @@ __all__ = [
     "decode",
     "setup_logging",
     "EventSink",
+    "run_shell",
 ]
 
 # A message stamped further ahead of the receiver's clock than this is refused ("far in the future").
@@ -183,3 +184,18 @@ def endpoints_from_args(a: argparse.Namespace) -> Any:
     from wire.transport import Endpoints
 
     return Endpoints(connect=tuple(a.connect), listen=tuple(a.listen), mode=a.mode, config_file=a.zenoh_config)
+
+
+def run_shell(name: str, log_level: str, endpoints: Any, make: Callable[[Any, logging.Logger], Any]) -> int:
+    """The common life of a process: log, open its one Zenoh session, build the shell with
+    ``make(session, log)``, stop it cleanly on SIGINT/SIGTERM (``shell.stop`` is an Event), run it."""
+    import signal
+
+    from wire.transport import open_session
+
+    log = setup_logging(name, log_level)
+    with open_session(endpoints) as session:
+        shell = make(session, log)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: shell.stop.set())
+        return shell.run()

@@ -15,8 +15,7 @@ __all__ = ["build_core"]
 def build_core(s: Scenario) -> WorldCore:
     """The simulation core for a scenario (pure; also used by tests and the bench)."""
     robots = s.vehicle_robots
-    gains = FirmwareGains() if s.world.k_R is None else FirmwareGains(
-        k_R=s.world.k_R, k_Omega=s.world.k_Omega or FirmwareGains().k_Omega)
+    gains = FirmwareGains.with_overrides(s.world.k_R, s.world.k_Omega)
     mocap = MocapConfig(rate_hz=s.world.mocap_hz, noise_pos_m=s.world.mocap_noise_m,
                         noise_att_rad=s.world.mocap_att_noise_rad, latency_ms=s.world.mocap_latency_ms,
                         velocity_cutoff_hz=s.world.mocap_vel_cutoff_hz,

@@ -73,6 +73,13 @@ class FirmwareGains:
     k_R: tuple[float, float, float] = (450.0, 450.0, 72.0)
     k_Omega: tuple[float, float, float] = (31.5, 31.5, 12.0)
 
+    @classmethod
+    def with_overrides(cls, k_R=None, k_Omega=None) -> FirmwareGains:
+        """The defaults with any gain given in the scenario (``world.k_R``, ``world.k_Omega``) in place."""
+        d = cls()
+        return cls(k_R=tuple(k_R) if k_R is not None else d.k_R,
+                   k_Omega=tuple(k_Omega) if k_Omega is not None else d.k_Omega)
+
     def absolute(self, inertia_kgm2: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(k_R in N·m/rad, k_Ω in N·m·s/rad) for a vehicle of diagonal inertia ``inertia_kgm2``."""
         j = np.asarray(inertia_kgm2, dtype=float)

@@ -14,7 +14,6 @@ In realtime the same loop is paced by the wall clock and never waits for anyone.
 from __future__ import annotations
 
 import argparse
-import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -25,9 +24,17 @@ import zenoh
 
 from wire.keys import Keys, parse_key
 from wire.messages import Clock, Command, State, Truth
-from wire.runtime import EventSink, Inbox, Rejects, add_process_args, decode, endpoints_from_args, setup_logging
+from wire.runtime import (
+    EventSink,
+    Inbox,
+    Rejects,
+    add_process_args,
+    decode,
+    endpoints_from_args,
+    run_shell,
+)
 from wire.scenario import Scenario, load_scenario
-from wire.transport import Endpoints, declare_alive, open_session, wait_alive, watch_alive
+from wire.transport import Endpoints, declare_alive, wait_alive, watch_alive
 from world.factory import build_core
 from world.vehicle_links import VehicleLinks
 
@@ -213,12 +220,7 @@ class _World:
 
 
 def main(cfg: WorldProcessConfig) -> int:
-    log = setup_logging("world", cfg.log_level)
-    with open_session(cfg.endpoints) as session:
-        w = _World(cfg, session, log)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: w.stop.set())
-        return w.run()
+    return run_shell("world", cfg.log_level, cfg.endpoints, lambda session, log: _World(cfg, session, log))
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
