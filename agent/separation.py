@@ -79,7 +79,7 @@ class SeparationConfig:
     margin_m: float = 0.05
     silent_after_s: float = 0.25
     silent_growth_mps: float = 0.25
-    silent_radius_max_m: float = 0.5
+    silent_radius_max_m: float = 0.25
     first_sample_s: float = 0.15
     bias_rad: float = math.radians(30.0)
     bias_speed_mps: float = 0.5

@@ -56,17 +56,21 @@ def test_silent_robot_parks_and_the_others_drop_it(children, tmp_path):
         st = sorted(run.status[i], key=lambda d: d["t_ns"])
         zero = next(d["t_ns"] for d in st if d["t_ns"] >= t_f * _NS and d["weights"].get("2", 1) == 0)
         assert (zero - t_f * _NS) / _NS <= timeout + 0.05 + 0.1
-    # robot 2 flew to its parking point, out of the formation, and kept clear of everyone
+    # robot 2 flew to its parking point, out of the formation, and kept clear of everyone: it holds the
+    # point unless a robot of the formation comes within reach (then its replanned hover gives way,
+    # docs/formation.md), and never comes closer than min_separation
     ev = next(e for e in run.events if e.get("source") == "agent/2" and e["kind"] == "failure")
     park = np.asarray(ev["details"]["park"])
     t = run.truth_t[2]
-    late = (t > (t_f + 4) * _NS) & (t <= scen.track_end_s * _NS)
-    assert np.linalg.norm(run.truth_p[2][late] - park, axis=1).max() < 0.05
+    others = np.stack([run.truth_p[j][np.isin(run.truth_t[j], t)] for j in (1, 3, 4)])  # (3, n, 3)
+    off_park = np.linalg.norm(run.truth_p[2] - park, axis=1)[(t >= (t_f + 3) * _NS) & (t <= scen.track_end_s * _NS)]
+    print(f"parked robot off its park point: min {off_park.min():.3f} m, max {off_park.max():.3f} m, "
+          f"at the track's end {off_park[-1]:.3f} m", file=sys.stderr)
+    assert off_park.min() < 0.05 and off_park.max() < 0.3 and off_park[-1] < 0.05  # 3.2, 21.6, 3.5 cm measured
     after = t >= t_f * _NS
-    gaps = [np.linalg.norm(run.truth_p[2][after] - run.truth_p[j][np.isin(run.truth_t[j], t[after])], axis=1).min()
-            for j in (1, 3, 4)]
-    print("closest approach of the parked robot (m):", [round(g, 2) for g in gaps], file=sys.stderr)
-    assert min(gaps) > 0.4
+    gaps = np.linalg.norm(others[:, after] - run.truth_p[2][after][None], axis=2).min(axis=1)
+    print("closest approach of the parked robot (m):", [round(float(g), 2) for g in gaps], file=sys.stderr)
+    assert gaps.min() >= scen.min_separation_m
     assert not [e for e in run.events if e.get("kind") == "collision"]
 
 

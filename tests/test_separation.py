@@ -153,11 +153,11 @@ def test_a_silent_neighbour_is_kept_away_from_with_a_growing_radius_then_forgott
     cfg = SeparationConfig()
     p = hold(0, [0.0, 0.0, 1.0, 0.0])
     heard = {2: (p, 0), 3: (p, 900_000_000)}
-    at = {t: {o.id: o.radius_m for o in obstacles_from(heard, int(t * S), cfg)} for t in (0.2, 1.0, 2.0, 2.3)}
+    at = {t: {o.id: o.radius_m for o in obstacles_from(heard, int(t * S), cfg)} for t in (0.2, 1.0, 1.2, 1.3)}
     assert at[0.2] == {2: 0.0, 3: 0.0}
     assert at[1.0][2] == pytest.approx(cfg.silent_growth_mps * (1.0 - cfg.silent_after_s)) and at[1.0][3] == 0.0
-    assert at[2.0][2] == pytest.approx(0.4375)
-    assert 2 not in at[2.3], "a radius above silent_radius_max_m: forgotten"
+    assert at[1.2][2] == pytest.approx(0.2375)
+    assert 2 not in at[1.3], "a radius above silent_radius_max_m (0.25 m, 1.25 s after it was heard): forgotten"
     assert obstacles_from(heard, int(1.0 * S), cfg, exclude=[3])[0].id == 2
 
 

@@ -205,16 +205,18 @@ class Run:
         return fig
 
     def shape_error_figure(self) -> Any:
-        """Every pair's shape error ‖(p_j − p_i) − s_ij‖ from truth over fleet time (cm)."""
-        from formflight.tools.metrics import formation_shape, pair_shape_error
+        """Every pair's shape error ‖(p_j − p_i) − s_ij‖ from truth over fleet time (cm), against the moving
+        target s_ij(t) when the formation changes shape."""
+        from formflight.tools.metrics import formation_target, pair_shape_error
 
         fig = self._figure()
         ax = fig.add_subplot()
         ids = [r.id for r in self.scenario.vehicle_robots if r.id in self.truth]
         if self.scenario.formation is not None:
+            target = formation_target(self.scenario, self.data)
             for a, i in enumerate(ids):
                 for j in ids[a + 1:]:
-                    t, e, _ey = pair_shape_error(self.data, formation_shape(self.scenario), i, j, 0, 2**62)
+                    t, e, _ey = pair_shape_error(self.data, target, i, j, 0, 2**62)
                     ax.plot(t * 1e-9, e * 100, lw=0.8, label=f"{i}-{j}")
         ax.set(xlabel="fleet time (s)", ylabel="shape error (cm)", title="pair shape error")
         ax.legend(loc="best", fontsize="small", ncols=2)

@@ -168,7 +168,7 @@ class FormationConfig:
     separation_margin_m: float = 0.05
     silent_after_s: float = 0.25
     silent_growth_mps: float = 0.25
-    silent_radius_max_m: float = 0.5
+    silent_radius_max_m: float = 0.25
 
     def _check(self, p: str) -> None:
         positive(f"{p}.horizon_s", self.horizon_s)
