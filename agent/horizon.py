@@ -541,26 +541,27 @@ class RecedingHorizonPlanner:
     def _plan(self, t_c_ns: int, coeffs: np.ndarray) -> PiecewisePolynomial:
         return PiecewisePolynomial(int(t_c_ns), self._segs, coeffs.reshape(-1, self._n1, AXES).transpose(0, 2, 1))
 
-    def _obstacle_samples(self, t_c_ns: int, obstacles: Sequence[Obstacle]) -> np.ndarray:
-        """(J, K, 2, 3): each obstacle's position and velocity at the separation samples — taken from the
-        samples of x_d already made when the obstacle is a weighted neighbour, else sampled in one batch."""
+    def _obstacle_samples(self, t_c_ns: int, obstacles: Sequence[Obstacle], velocity: bool) -> np.ndarray:
+        """(J, K, 3) each obstacle's position at the separation samples, or with ``velocity`` (J, K, 2, 3)
+        position and velocity — taken from the samples of x_d already made when the obstacle is a weighted
+        neighbour (the usual case: one fancy index), else sampled in one batch."""
         sep = self.separation
         assert sep is not None
-        out = np.empty((len(obstacles), sep.tau_s.size, 2, 3))
         raw = self._raw
-        have = {}
+        ks = [-1] * len(obstacles)
         if raw is not None and raw[0] == t_c_ns and raw[1] is self._offsets:
             have = {id(p): k for k, p in enumerate(raw[2])}
-        rest = []
-        for n, o in enumerate(obstacles):
-            k = have.get(id(o.plan))
-            if k is None:
-                rest.append(n)
-            else:
+            ks = [have.get(id(o.plan), -1) for o in obstacles]
+            if min(ks) >= 0:
+                rows = np.array(ks)[:, None]
+                return raw[3][rows, self._sep_idx, :2, :3] if velocity else raw[3][rows, self._sep_idx, 0, :3]
+        out = np.empty((len(obstacles), sep.tau_s.size, 2, 3))
+        rest = [n for n, k in enumerate(ks) if k < 0]
+        for n, k in enumerate(ks):
+            if k >= 0:
                 out[n] = raw[3][k, self._sep_idx, :2, :3]
-        if rest:
-            out[rest] = _batch_samples([obstacles[n].plan for n in rest], t_c_ns, sep.tau_s, 1)[..., :3]
-        return out
+        out[rest] = _batch_samples([obstacles[n].plan for n in rest], t_c_ns, sep.tau_s, 1)[..., :3]
+        return out if velocity else out[:, :, 0]
 
     def _linearisation(self, previous: PiecewisePolynomial, t_c_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """The previous plan's position and velocity at the separation samples (K, 3) each: one
@@ -589,14 +590,21 @@ class RecedingHorizonPlanner:
         """The plan's coefficients with the separation rows of agent/separation.py met (eq. 7 + (S))."""
         sep = self.separation
         assert sep is not None
-        obs = self._obstacle_samples(t_c_ns, obstacles)
-        obs_p = obs[:, :, 0]  # (J, K, 3)
-        keep = sep.cfg.keep_m + np.array([o.radius_m for o in obstacles])
+        obs_p = self._obstacle_samples(t_c_ns, obstacles, velocity=False)  # (J, K, 3)
+        radii = [o.radius_m for o in obstacles]
         p_unc = sep.rows[0] @ coeffs[:, :3]
-        if np.all(np.linalg.norm(p_unc[None] - obs_p, axis=2) >= keep[:, None]):
+        rel = p_unc[None] - obs_p
+        d2 = np.einsum("jka,jka->jk", rel, rel)
+        if max(radii) == 0.0:  # the usual case: one keep distance for all
+            free = d2.min() >= sep.cfg.keep_m**2
+            keep = np.full(len(obstacles), sep.cfg.keep_m)
+        else:
+            keep = sep.cfg.keep_m + np.array(radii)
+            free = bool(np.all(d2 >= (keep * keep)[:, None]))
+        if free:
             self.last_separation = "free"
             return coeffs
-        obs_v = obs[:, :, 1]
+        obs_v = self._obstacle_samples(t_c_ns, obstacles, velocity=True)[:, :, 1]
         lin_p = lin_v = None
         if previous is not None:
             lin_p, lin_v = self._linearisation(previous, t_c_ns)

@@ -9,14 +9,22 @@ for distances; about 1.5x what these runs measure for shape errors (docs/formati
 
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
 import pytest
 
 from formflight.shell.transport import Endpoints
+from formflight.tools import report
 from formflight.tools.change import publish_change
-from formflight.tools.metrics import min_pair_distances, moving_shape_error
+from formflight.tools.metrics import (
+    formation_shape,
+    formation_target,
+    min_pair_distances,
+    moving_shape_error,
+    pair_shape_error,
+)
 from formflight.tools.rundata import load_run
 from formflight.wire.scenario import load_scenario
 from tests.conftest import SCENARIOS, wait_for_file
@@ -88,6 +96,23 @@ def test_swap_sides_with_a_third_in_the_crossing(children, tmp_path):
     out, proc = _start(children, tmp_path, "swap", ov)
     scen, run = _finish(tmp_path, "swap", out, proc, ov)
     _check_change(scen, run, _T_CHANGE_S, "swap")
+    # summary.json measures against the moving target and has the closest approach; the report has the
+    # formation-change section with its two figures and both claims holding
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["separation"]["closest_overall_m"] >= scen.min_separation_m
+    t0 = int((scen.leader.start_s + 2.0) * _NS)
+    _, e, _ = pair_shape_error(run, formation_target(scen, run), 2, 3, t0, int(scen.track_end_s * _NS))
+    assert summ["shape_error"]["2-3"]["position_m"]["median"] == pytest.approx(float(np.median(e)))
+    _, fixed, _ = pair_shape_error(run, formation_shape(scen), 2, 3, t0, int(scen.track_end_s * _NS))
+    assert np.median(fixed) > 0.5 > np.median(e), "against the fixed shape the swap would be a 1.5 m error"
+    rep = tmp_path / "report"
+    assert report.main(report.ReportConfig(out, rep)) == 0
+    md = (rep / "results.md").read_text()
+    assert "## Formation changes and separation (swap)" in md
+    assert (rep / "pair_distances_swap.png").stat().st_size > 10_000
+    assert (rep / "shape_error_moving_swap.png").stat().st_size > 10_000
+    claims = [line for line in md.splitlines() if line.startswith("| No two centres") or line.startswith("| New shape")]
+    assert len(claims) == 2 and all(line.rstrip().endswith("| holds |") for line in claims), claims
 
 
 @pytest.mark.timeout(400)
