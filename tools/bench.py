@@ -1,6 +1,7 @@
 """``formflight bench``: speed figures, printed, never asserted (tests check correctness only).
 
-Figures: minimum-snap solve for the 8-keyframe course (equality-only and bounded); the formation QP;
+Figures: minimum-snap solve for the 8-keyframe course (equality-only and bounded); the formation QP
+(and with the separation rows: inactive, and solved by PIQP; docs/formation.md);
 one SE(3) control step; world step per vehicle at N = 1, 4, 16, 64 with the "ideal" and the "lab" plant
 (CPU time of the stepping thread); the lockstep real-time factor of
 ``single.toml`` through the real processes.
