@@ -23,7 +23,7 @@ projection of the origin onto a polyhedron,
     minimise ‖z‖²   subject to   G z ≥ h,                                                     (P)
 
 3 × 8 variables for a degree-11 plan (x, y, z; the yaw is unconstrained and stays a*), one row per
-(neighbour, sample). Rows are generated: PIQP first sees the rows within ``_BAND_M`` of their bound at
+(neighbour, sample). Rows are generated: PIQP first sees the rows within ``_BAND_M`` (5 cm) of their bound at
 a*, then any row the answer violates, until all hold. When a* already keeps every distance at every
 sample, (P) is not solved at all (the fast path of today's planner).
 
@@ -47,7 +47,7 @@ from formflight.wire.poly import PiecewisePolynomial
 
 __all__ = ["SeparationConfig", "Obstacle", "SeparationInfeasible", "SeparatingPlanes", "obstacles_from"]
 
-_BAND_M = 0.10  # rows within this of their bound at the unconstrained optimum are handed to PIQP first
+_BAND_M = 0.05  # rows within this of their bound at the unconstrained optimum are handed to PIQP first
 _ROW_TOL_M = 1e-6  # a row counts as violated beyond this
 _MAX_ROUNDS = 4
 _NS = 1_000_000_000
