@@ -223,11 +223,15 @@ class AgentCore:
 
     def on_formation_change(self, change: FormationChange, t_ns: int, sender: int = 0) -> bool:
         """A run-time change (``formation/change``) arrived at fleet time ``t_ns``: adopted into the shape
-        schedule, or refused (it does not start at least RUNTIME_LEAD_S ahead, overlaps a change, is
-        inconsistent or cannot be held) and ignored; either way an event goes out with the next tick."""
+        schedule, or refused (it does not come from the leader or an operator, does not start at least
+        RUNTIME_LEAD_S ahead, overlaps a change, is inconsistent or cannot be held) and ignored; either way
+        an event goes out with the next tick."""
         if self.schedule is None:
             return False
         try:
+            if sender not in (0, self.s.leader_id):  # the ACL enforces it in the secure profile; this says so
+                raise ScenarioError(f"formation/change from robot {sender}: only the leader ({self.s.leader_id}) "
+                                    "or an operator (0) may change the formation")
             self.schedule = self.schedule.with_change(change, int(t_ns))
         except ScenarioError as e:
             self._pending_events.append(("formation_change_refused", {"reason": str(e)[:300], "from": int(sender),

@@ -221,19 +221,20 @@ def test_a_run_time_change_that_cannot_be_held_or_comes_too_late_is_refused():
     same = dict(SWAPPED, **{"3": SWAPPED["2"]})
     assert not core.on_formation_change(FormationChange(4.0, 3.0, same), 2 * S)
     assert not core.on_formation_change(FormationChange(2.2, 3.0, SWAPPED), 2 * S)  # starts 0.2 s after arriving
+    assert not core.on_formation_change(FormationChange(4.0, 3.0, SWAPPED), 2 * S, sender=3)  # a follower
     assert core.on_formation_change(FormationChange(4.0, 3.0, SWAPPED), 2 * S)
     assert not core.on_formation_change(FormationChange(6.0, 1.0, SWAPPED), 2 * S)  # overlaps the one accepted
     tight = dict(SWAPPED, **{"4": (-0.8, -0.3, 0.0, 0.0)})
     assert not core.on_formation_change(FormationChange(8.0, 1.0, tight), 2 * S)
     out = core.tick(2 * S + 10_000_000, None)
     got = [(k, d.get("reason", "")) for k, d in out.events if k.startswith("formation_change_")]
-    assert [k for k, _ in got] == ["formation_change_refused", "formation_change_refused",
-                                   "formation_change_accepted", "formation_change_refused",
-                                   "formation_change_refused"]
+    assert [k for k, _ in got] == ["formation_change_refused"] * 3 + ["formation_change_accepted"] + [
+        "formation_change_refused"] * 2
     assert "robots 2 and 3 are asked for the same point" in got[0][1]
     assert "less than 0.5 s after it arrived" in got[1][1]
-    assert "before the previous change has ended" in got[3][1]
-    assert "robots 2 and 4 would be 0.450 m apart" in got[4][1]
+    assert "from robot 3: only the leader (1) or an operator (0)" in got[2][1]
+    assert "before the previous change has ended" in got[4][1]
+    assert "robots 2 and 4 would be 0.450 m apart" in got[5][1]
     assert len(core.schedule.phases) == 1
 
 
