@@ -9,7 +9,9 @@ The non-convex condition ‖p_i(τ_k) − p_j(τ_k)‖ ≥ d at a sample time τ
 which implies it (Cauchy–Schwarz: ‖x‖ ≥ nᵀx), so (S) is safe for *any* unit n_k; the choice only decides
 how conservative it is. n_k is the direction from the neighbour's plan p_j(τ_k) to this robot's
 *previous* plan p̄_i(τ_k) (the linearisation point: the plan it flew into this replan, so successive
-replans form a sequential convex programme), rotated about +z by a bias angle that grows with the
+replans form a sequential convex programme) — horizontal when the two are further apart horizontally
+than vertically, so robots pass beside each other, never over (the downwash) — rotated about +z by a
+bias angle that grows with the
 pair's closing speed −n_kᵀ(v̄_i − v_j): both robots of a pair compute the same angle and so the same
 plane (n_ji = −n_ij), and a head-on pair — which a straight blend of two swapping robots always is —
 slides past on the right instead of stopping face to face. At zero closing speed (holding a shape)
@@ -157,6 +159,10 @@ class SeparatingPlanes:
         """(J, K, 3) unit normals n_k of (S): from each neighbour toward the linearisation point, rotated
         about +z by the closing-speed bias."""
         rel = lin_p[None, :, :] - obs_p  # (J, K, 3)
+        # A pair more apart horizontally than vertically is separated by a vertical plane: passing above or
+        # below another robot puts the lower one in the upper one's downwash (docs/formation.md).
+        level = rel[..., 0] ** 2 + rel[..., 1] ** 2 >= rel[..., 2] ** 2
+        rel[..., 2] = np.where(level, 0.0, rel[..., 2])
         norm = np.sqrt((rel * rel).sum(axis=2))
         tiny = norm < 1e-6
         if tiny.any():  # coincident: any unit vector is safe; one both robots of the pair agree on (±y)

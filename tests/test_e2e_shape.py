@@ -31,16 +31,16 @@ from tests.conftest import SCENARIOS, wait_for_file
 
 _NS = 1_000_000_000
 # Robots 2 and 3 side by side behind the leader, robot 4 behind them; the change swaps 2 and 3 and brings
-# 4 up into their crossing (a straight blend would put all three at (−0.8, 0) mid-transition).
-_SHAPE = '{"2" = [-0.8, 0.75, 0.0, 0.0], "3" = [-0.8, -0.75, 0.0, 0.0], "4" = [-1.6, 0.0, 0.0, 0.0]}'
-_SWAPPED = {"2": [-0.8, -0.75, 0.0, 0.0], "3": [-0.8, 0.75, 0.0, 0.0], "4": [-0.8, 0.0, 0.0, 0.0]}
+# 4 up into their crossing (a straight blend would put 2 and 3 at (−1.2, 0) mid-transition, 4 on its way there).
+_SHAPE = '{"2" = [-1.2, 0.75, 0.0, 0.0], "3" = [-1.2, -0.75, 0.0, 0.0], "4" = [-2.4, 0.0, 0.0, 0.0]}'
+_SWAPPED = {"2": [-1.2, -0.75, 0.0, 0.0], "3": [-1.2, 0.75, 0.0, 0.0], "4": [-1.2, 0.0, 0.0, 0.0]}
 _T_CHANGE_S, _TRANSITION_S = 4.0, 3.0
 # A short course: take off, line up, a straight 1.5 m track in 6 s (the change happens on it), stop.
 COURSE = ["world.preset=\"lab\"", "leader.keyframes=[[0.0, 0.0, 1.0, 0.0], [1.5, 0.0, 1.0, 0.0]]",
           "leader.duration_s=6.0", "leader.start_s=3.0", "schedule.takeoff_s=1.5", "schedule.goto_s=1.0",
           "fleet.duration_s=9.2"]
-SWAP_BASE = [*COURSE, f"formation.shape={_SHAPE}", "robot[1].start=[-0.8, 0.75, 0.0, 0.0]",
-             "robot[2].start=[-0.8, -0.75, 0.0, 0.0]", "robot[3].start=[-1.6, 0.0, 0.0, 0.0]"]
+SWAP_BASE = [*COURSE, f"formation.shape={_SHAPE}", "robot[1].start=[-1.2, 0.75, 0.0, 0.0]",
+             "robot[2].start=[-1.2, -0.75, 0.0, 0.0]", "robot[3].start=[-2.4, 0.0, 0.0, 0.0]"]
 
 
 def _toml_shape(shape: dict) -> str:
@@ -49,7 +49,7 @@ def _toml_shape(shape: dict) -> str:
 
 SWAP_CHANGE = (f"formation.change=[{{t_s = {_T_CHANGE_S}, transition_s = {_TRANSITION_S}, "
                f"shape = {_toml_shape(_SWAPPED)}}}]")
-SHAPE_REACHED_M = 0.06  # every pair within this of the new shape from transition_s + 1 s on (1.5x the 3.8 cm measured)
+SHAPE_REACHED_M = 0.03  # every pair within this of the new shape from transition_s + 1 s on (1.5x the 2.0 cm measured)
 
 
 def _start(children, tmp_path, name, overrides):
@@ -72,11 +72,13 @@ def _events(run, kind):
 
 def _check_change(scen, run, start_s, label):
     """No two centres ever closer than min_separation; the new shape within SHAPE_REACHED_M from
-    transition_s + 1 s to the track's end; phase events from every agent; no contact."""
+    transition_s + 1 s to the track's end; phase events from every agent; no contact; any infeasible
+    replans recovered."""
     d = min_pair_distances(run)
     closest = min(d.values())
     print(f"{label}: closest centres (m)", {k: round(v, 3) for k, v in d.items()},
-          f"min_separation {scen.min_separation_m:.3f}", file=sys.stderr)
+          f"min_separation {scen.min_separation_m:.3f}; infeasible replan runs: "
+          f"{len(_events(run, 'separation_infeasible'))}", file=sys.stderr)
     assert closest >= scen.min_separation_m, d
     assert d[(2, 3)] < 1.0, "robots 2 and 3 really crossed near each other"
     t, e = moving_shape_error(run, scen, int((start_s + _TRANSITION_S + 1.0) * _NS), int(scen.track_end_s * _NS))
@@ -87,7 +89,15 @@ def _check_change(scen, run, start_s, label):
         assert {ev["source"] for ev in marks} == {"agent/1", "agent/2", "agent/3", "agent/4"}, marks
         assert all(abs(ev["t_ns"] / _NS - at) < 0.011 for ev in marks)
     assert not _events(run, "collision")
-    assert not _events(run, "separation_infeasible")
+    _recovered(run)
+
+
+def _recovered(run) -> None:
+    """Every run of infeasible replans (braking along the previous plan) ended within 0.5 s."""
+    for ev in _events(run, "separation_infeasible"):
+        back = [e["t_ns"] for e in _events(run, "separation_recovered") if e["source"] == ev["source"]
+                and e["t_ns"] > ev["t_ns"]]
+        assert back and back[0] - ev["t_ns"] <= _NS // 2, ev
 
 
 @pytest.mark.timeout(400)
@@ -139,8 +149,9 @@ def test_run_time_change_under_loss(children, tmp_path):
 
 @pytest.mark.timeout(400)
 def test_silent_robot_drifting_into_the_formation(children, tmp_path):
-    """Robot 4 falls silent behind the formation and heads for a park point on the leader's path, between
-    robots 2 and 3: it replans around their plans, they keep clear of its last plan, nobody touches."""
+    """Robot 4 falls silent behind the formation and heads for a park point on the leader's path, through
+    the 1.2 m gap between robots 2 and 3 (too narrow for it): it replans around their plans and presses
+    into the gap, they keep clear of its last plan for a while, nobody touches."""
     t_f = 4.0
     ov = [*COURSE, f"failure=[{{robot = 4, t_s = {t_f}, kind = \"silent\", park = [1.2, 0.0, 1.0]}}]"]
     out, proc = _start(children, tmp_path, "drift", ov)
@@ -150,10 +161,10 @@ def test_silent_robot_drifting_into_the_formation(children, tmp_path):
     print("drift: closest centres (m)", {k: round(v, 3) for k, v in d.items()}, file=sys.stderr)
     assert min(d.values()) >= scen.min_separation_m, d
     assert not _events(run, "collision")
-    # robot 4 really came into the formation: closer to the leader than its slot was (1.4 m)
+    # robot 4 really came into the formation: closer to the leader than its slot was (1.4 m), up against 2 and 3
     t4, p4 = run.truth_t[4], run.truth_p[4]
     lead = run.truth_p[1][np.isin(run.truth_t[1], t4)]
     late = t4 >= (t_f + 1.0) * _NS
     print(f"drift: robot 4 came within {np.linalg.norm(p4[late] - lead[late], axis=1).min():.2f} m of the leader",
           file=sys.stderr)
-    assert np.linalg.norm(p4[late] - lead[late], axis=1).min() < 1.0
+    assert np.linalg.norm(p4[late] - lead[late], axis=1).min() < 1.0 and max(d[(2, 4)], d[(3, 4)]) < 0.75

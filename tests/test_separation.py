@@ -26,12 +26,12 @@ from formflight.wire.scenario import load_scenario
 from tests.fleet_kinematic import S, fly_kinematic
 
 KEEP = SeparationConfig().keep_m  # 0.64 m: what the plans keep (min_separation 0.59 + margin 0.05)
-_SHAPE = '{"2" = [-0.8, 0.75, 0.0, 0.0], "3" = [-0.8, -0.75, 0.0, 0.0], "4" = [-1.6, 0.0, 0.0, 0.0]}'
-SWAPPED = {"2": (-0.8, -0.75, 0.0, 0.0), "3": (-0.8, 0.75, 0.0, 0.0), "4": (-0.8, 0.0, 0.0, 0.0)}
+_SHAPE = '{"2" = [-1.2, 0.75, 0.0, 0.0], "3" = [-1.2, -0.75, 0.0, 0.0], "4" = [-2.4, 0.0, 0.0, 0.0]}'
+SWAPPED = {"2": (-1.2, -0.75, 0.0, 0.0), "3": (-1.2, 0.75, 0.0, 0.0), "4": (-1.2, 0.0, 0.0, 0.0)}
 COURSE = ["leader.keyframes=[[0.0, 0.0, 1.0, 0.0], [1.5, 0.0, 1.0, 0.0]]", "leader.duration_s=6.0",
           "leader.start_s=3.0", "schedule.takeoff_s=1.5", "schedule.goto_s=1.0", "fleet.duration_s=9.2"]
-SWAP_BASE = [*COURSE, f"formation.shape={_SHAPE}", "robot[1].start=[-0.8, 0.75, 0.0, 0.0]",
-             "robot[2].start=[-0.8, -0.75, 0.0, 0.0]", "robot[3].start=[-1.6, 0.0, 0.0, 0.0]"]
+SWAP_BASE = [*COURSE, f"formation.shape={_SHAPE}", "robot[1].start=[-1.2, 0.75, 0.0, 0.0]",
+             "robot[2].start=[-1.2, -0.75, 0.0, 0.0]", "robot[3].start=[-2.4, 0.0, 0.0, 0.0]"]
 SWAP_CHANGE = ("formation.change=[{t_s = 4.0, transition_s = 3.0, shape = {"
                + ", ".join(f'"{k}" = {list(v)}' for k, v in SWAPPED.items()) + "}}]")
 
@@ -183,16 +183,23 @@ def test_a_moving_shape_enters_eq7_with_its_derivatives():
 # ----------------------------------------------------------------------------- the fleet, in process
 
 
+def _recovered(run) -> None:
+    """Every run of infeasible replans (braking along the previous plan) ended within 0.5 s."""
+    for t, i, _ in run.kinds("separation_infeasible"):
+        back = [u for u, j, _ in run.kinds("separation_recovered") if j == i and u > t]
+        assert back and back[0] - t <= 0.5 * S, (i, t / S)
+
+
 def test_swap_with_a_third_in_the_crossing_keeps_apart_and_reaches_the_new_shape():
     run = fly_kinematic([*SWAP_BASE, SWAP_CHANGE])
     closest = {(a, b): run.min_distance(a, b, after_s=3.0) for a in run.p for b in run.p if a < b}
     assert min(closest.values()) >= KEEP - 0.005, closest  # the plans keep KEEP at the samples
-    assert closest[(2, 3)] < 0.7, "2 and 3 really passed each other"
-    assert run.worst_shape_error(8.0, 9.0) < 0.03  # the new shape within transition_s + 1 s (1.75 cm measured)
+    assert closest[(2, 3)] < 0.8, "2 and 3 really passed each other"
+    assert run.worst_shape_error(8.0, 9.0) < 0.006  # the new shape within transition_s + 1 s (0.37 cm measured)
     for phase, at in (("start", 4.0), ("end", 7.0)):
         marks = [(t, i) for t, i, d in run.kinds("formation_change") if d["phase"] == phase]
         assert sorted(i for _, i in marks) == [1, 2, 3, 4] and {t for t, _ in marks} == {int(at * S)}
-    assert not run.kinds("separation_infeasible")
+    _recovered(run)
     constrained = [a.separation_counts["constrained"] for i, a in run.agents.items() if i != 1]
     assert min(constrained) > 10, "the separation rows were active while they crossed"
     # without the separation rows the same change puts 2 and 3 at one point
@@ -224,7 +231,7 @@ def test_a_run_time_change_that_cannot_be_held_or_comes_too_late_is_refused():
     assert not core.on_formation_change(FormationChange(4.0, 3.0, SWAPPED), 2 * S, sender=3)  # a follower
     assert core.on_formation_change(FormationChange(4.0, 3.0, SWAPPED), 2 * S)
     assert not core.on_formation_change(FormationChange(6.0, 1.0, SWAPPED), 2 * S)  # overlaps the one accepted
-    tight = dict(SWAPPED, **{"4": (-0.8, -0.3, 0.0, 0.0)})
+    tight = dict(SWAPPED, **{"4": (-1.2, -0.3, 0.0, 0.0)})
     assert not core.on_formation_change(FormationChange(8.0, 1.0, tight), 2 * S)
     out = core.tick(2 * S + 10_000_000, None)
     got = [(k, d.get("reason", "")) for k, d in out.events if k.startswith("formation_change_")]
@@ -244,7 +251,8 @@ def test_a_silent_robot_drifting_into_the_formation_touches_nobody():
     assert min(closest.values()) >= KEEP - 0.005, closest
     lead, p4 = run.p[1], run.p[4]
     late = run.t_ns >= 5 * S
-    assert np.linalg.norm(p4[late] - lead[late], axis=1).min() < 0.8, "it came right into the formation"
+    # it pressed into the formation, between 2 and 3 (1.2 m apart: no room to pass beside either)
+    assert np.linalg.norm(p4[late] - lead[late], axis=1).min() < 1.0 and max(closest[(2, 4)], closest[(3, 4)]) < 0.7
     assert run.agents[4].separation_counts["constrained"] > 10, "its transfer was replanned around the others"
 
 

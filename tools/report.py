@@ -72,7 +72,7 @@ _NS = 1_000_000_000
 _PAPER_SPEED_TRIALS = (32.0, 24.0, 16.0, 12.0, 10.0)
 _SAME_RATE_RATIO = 1.5  # decay constants within this factor count as "the same rate"
 _NO_BASELINE = {"tau_s": float("nan"), "e0_m": float("nan"), "e_end_m": float("nan")}
-_REACHED_TOL_M = 0.06  # a new shape is reached once every pair stays within this of s(t)
+_REACHED_TOL_M = 0.05  # a new shape is reached once every pair stays within this of s(t) (lab: 2-3.5 cm held)
 _REACHED_WITHIN_S = 1.0  # issue 13: the new shape within transition_s + 1 s
 
 
