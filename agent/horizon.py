@@ -54,18 +54,22 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from math import comb, factorial
 
 import numpy as np
 
+from formflight.agent.separation import Obstacle, SeparatingPlanes, SeparationConfig, SeparationInfeasible
+from formflight.wire.formation_change import smoothstep_array
 from formflight.wire.poly import PiecewisePolynomial
 
-__all__ = ["HorizonConfig", "RecedingHorizonPlanner", "bench_horizon", "kappa_for_pole", "AXES"]
+__all__ = ["HorizonConfig", "RecedingHorizonPlanner", "bench_horizon", "kappa_for_pole", "AXES",
+           "SeparationInfeasible"]
 
 AXES = 4
+_SEPARATION_SPACING_S = 0.045  # the separation samples are Gauss nodes at least this far apart
 _REST_TOL = 1e-3  # m/s and m/s²: a plan whose end speed and acceleration are below this ends at rest
 
 
@@ -92,6 +96,7 @@ class HorizonConfig:
         initial_order: r, the plan matches the given derivatives 0..r at t_c (3: up to jerk).
         quadrature_nodes: Gauss–Legendre nodes over the horizon (shared among the segments in
             proportion to their length, at least degree + 1 each).
+        separation: the separation constraints (agent/separation.py); None: none (eq. 7 as in the paper).
     """
 
     horizon_s: float = 1.5
@@ -101,6 +106,7 @@ class HorizonConfig:
     kappa: tuple[float, ...] = kappa_for_pole(5.0)
     initial_order: int = 3
     quadrature_nodes: int = 32
+    separation: SeparationConfig | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.horizon_s) and self.horizon_s > 0.0):
@@ -157,6 +163,39 @@ def _derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
     idx.setflags(write=False)
     fall.setflags(write=False)
     return idx, fall
+
+
+def _batch_samples(plans: Sequence[PiecewisePolynomial], t_ns: int, offsets_s: np.ndarray, up_to: int) -> np.ndarray:
+    """(J, P, up_to + 1, axes): derivatives 0..up_to of each plan at t_ns + offsets, in one batch (a plan
+    holds its end value outside its span, derivatives 0), as ``PiecewisePolynomial.evaluate`` gives them."""
+    n1 = max(p.coeffs.shape[2] for p in plans)
+    n_ax = plans[0].n_axes
+    rows, starts, locs, inside = [], [], [], []
+    base = 0
+    stack = np.zeros((sum(p.n_segments for p in plans), n_ax, n1))
+    for p in plans:
+        t_rel = (int(t_ns) - p.t0_ns) * 1e-9 + offsets_s
+        inside.append((t_rel >= 0.0) & (t_rel <= p.duration_s))
+        tc = np.clip(t_rel, 0.0, p.duration_s)
+        k = np.clip(np.searchsorted(p.knots_s, tc, side="right") - 1, 0, p.n_segments - 1)
+        locs.append(tc - p.knots_s[k])
+        rows.append(k + base)
+        stack[base:base + p.n_segments, :, : p.coeffs.shape[2]] = p.coeffs
+        base += p.n_segments
+        starts.append(base)
+    seg = np.concatenate(rows)
+    tau = np.concatenate(locs)
+    pw = np.empty((tau.size, n1))
+    pw[:, 0] = 1.0
+    pw[:, 1:] = tau[:, None]
+    np.multiply.accumulate(pw, axis=1, out=pw)
+    idx, fall = _derivative_basis(n1, up_to)
+    vals = np.matmul(pw[:, idx] * fall, stack[seg].transpose(0, 2, 1))  # (J·P, up_to + 1, axes)
+    vals = vals.reshape(len(plans), offsets_s.size, up_to + 1, n_ax)
+    out_of_span = ~np.stack(inside)
+    if out_of_span.any():
+        vals[:, :, 1:, :][out_of_span] = 0.0
+    return vals
 
 
 class RecedingHorizonPlanner:
@@ -242,6 +281,42 @@ class RecedingHorizonPlanner:
         self._stack: tuple | None = None  # the neighbours' stacked coefficients, see _tables_for
         self._n1 = n1
         self.last_solve_s = 0.0
+        self.last_separation = "off"  # "off" | "free" (no row active) | "constrained" | "infeasible"
+        self.separation: SeparatingPlanes | None = None
+        self._raw: tuple | None = None  # the last samples of the neighbours' plans (see _desired_samples)
+        if cfg.separation is not None:
+            # The separation samples: the quadrature nodes from first_sample_s on, thinned where Gauss
+            # nodes crowd (near the horizon's end) to at least _SEPARATION_SPACING_S apart.
+            keep_idx, last = [], -np.inf
+            for q, tq in enumerate(self._nodes_s):
+                if tq >= cfg.separation.first_sample_s and tq - last >= _SEPARATION_SPACING_S - 1e-12:
+                    keep_idx.append(q)
+                    last = tq
+            self._sep_idx = 1 + np.array(keep_idx)  # indices into _offsets
+            tau = self._nodes_s[keep_idx]
+            self.separation = SeparatingPlanes(hess, amat, to_seconds, self._sample_rows(tau), tau, cfg.separation)
+
+    def _sample_rows(self, tau: np.ndarray) -> np.ndarray:
+        """(3, len(tau), nv): value, velocity and acceleration at each τ, acting on the wire's coefficients
+        (ascending powers of local seconds, segment-major)."""
+        n1, segs = self._n1, self._segs
+        starts = np.concatenate([[0.0], np.cumsum(segs)[:-1]])
+        k = np.clip(np.searchsorted(starts, tau, side="right") - 1, 0, segs.size - 1)
+        loc = tau - starts[k]
+        out = np.zeros((3, tau.size, segs.size * n1))
+        p = np.arange(n1)
+        for r in range(3):
+            fall = np.array([math.perm(int(q), r) for q in p], dtype=float)
+            powers = np.where(p >= r, loc[:, None] ** np.maximum(p - r, 0), 0.0) * fall
+            for row, (kk, pw) in enumerate(zip(k, powers, strict=True)):
+                out[r, row, kk * n1:(kk + 1) * n1] = pw
+        return out
+
+    @property
+    def sample_offsets_s(self) -> np.ndarray:
+        """The times (s from t_c) at which the planner samples x_d: 0, then the quadrature nodes. A
+        moving shape is given to :meth:`update` as s_ij and its derivatives 0..k at these times."""
+        return self._offsets
 
     # -- desired state ---------------------------------------------------------------------------------
 
@@ -338,7 +413,11 @@ class RecedingHorizonPlanner:
         # Renormalise in case the given weights do not sum to 1 over the neighbours with plans.
         w_sum = sum(c for _, c in used)
         w = [c / w_sum for _, c in used]
+        # Kept for the separation rows: every neighbour's plan at every sample (derivatives 0 outside a span).
+        self._raw = (t_ns, offsets_s, ps, vals.reshape(n_j, n_p, K, AXES))
         yaw0 = vals[:, 3].tolist()
+        if any(np.ndim(shape_to[j]) > 1 for j, _ in used):
+            return self._desired_moving(vals, expired, w, used, shape_to, yaw0, own_yaw, n_p, K)
         shapes = []
         for (j, _), y0 in zip(used, yaw0, strict=True):
             s = np.asarray(shape_to[j], dtype=float).reshape(AXES).tolist()
@@ -361,6 +440,31 @@ class RecedingHorizonPlanner:
         acc = np.matmul(wp.T[:, None, :], vals.reshape(n_j, n_p, K * AXES).transpose(1, 0, 2)).reshape(n_p, K, AXES)
         acc[:, 0, :] -= wp.T @ np.array(shapes)
         return acc
+
+    def _desired_moving(self, vals, expired, w, used, shape_to, yaw0, own_yaw, n_p, K) -> np.ndarray:
+        """:meth:`_desired_samples` when some shape vector moves (a formation change, ShapeSchedule):
+        x_d⁽ʳ⁾ = Σ_j c_ij (x_j⁽ʳ⁾ − s_ij⁽ʳ⁾) at every sample and derivative r, the weights held over the
+        horizon (and renormalised where a plan has expired, as for fixed shapes)."""
+        n_j = len(used)
+        shapes = np.zeros((n_j, n_p, K, AXES))
+        for k, ((j, _), y0) in enumerate(zip(used, yaw0, strict=True)):
+            sv = np.asarray(shape_to[j], dtype=float)
+            if sv.ndim == 1:
+                shapes[k, :, 0, :] = sv.reshape(AXES)
+            else:
+                if sv.shape[0] != n_p or sv.shape[1] < K:
+                    raise ValueError(f"the shape samples to {j} must be ({n_p}, >={K}, 4) at sample_offsets_s, "
+                                     f"got {sv.shape}")
+                shapes[k] = sv[:, :K, :]
+            s0 = shapes[k, 0, 0, 3]
+            shapes[k, :, 0, 3] += 2.0 * math.pi * round((y0 - s0 - own_yaw) / (2.0 * math.pi))
+        v4 = vals.reshape(n_j, n_p, K, AXES) - shapes
+        if expired is None:
+            return np.tensordot(np.array(w), v4, axes=1)
+        wp = np.where(expired, 0.0, np.array(w)[:, None])  # (J, P)
+        tot = wp.sum(axis=0)
+        wp = np.where(tot > 0.0, wp / np.where(tot > 0.0, tot, 1.0), np.array(w)[:, None])
+        return np.einsum("jp,jpka->pka", wp, v4)
 
     def desired(
         self,
@@ -400,6 +504,9 @@ class RecedingHorizonPlanner:
         plans: Mapping[int, PiecewisePolynomial],
         weights: Mapping[int, float],
         shape_to: Mapping[int, np.ndarray],
+        obstacles: Sequence[Obstacle] = (),
+        previous: PiecewisePolynomial | None = None,
+        own_id: int = 0,
     ) -> PiecewisePolynomial:
         """Solve eq. (7) at t_c; returns the plan over [t_c, t_c + t_h] (segments ``config.segments_s``).
 
@@ -408,13 +515,145 @@ class RecedingHorizonPlanner:
             initial: (r+1, 4) derivatives 0..r of [x, y, z, ψ] at t_c (SI units, rad); extra rows ignored.
             plans: each neighbour's last plan.
             weights: the confidence row ``{j: c_ij}`` (neighbours with weight 0 or no plan are skipped).
-            shape_to: ``{j: s_ij}``, the shape vector from this robot i to neighbour j.
+            shape_to: ``{j: s_ij}``, the shape vector from this robot i to neighbour j: a (4,) vector, or
+                while the shape moves (a formation change) s_ij and its derivatives 0..k at
+                :attr:`sample_offsets_s`, shape (len(sample_offsets_s), k + 1, 4).
+            obstacles: the robots to keep clear of (``config.separation``; agent/separation.py).
+            previous: this robot's previous plan, the linearisation point of the separation rows.
+            own_id: this robot's id (breaks the tie of two robots at one point).
+
+        Raises:
+            SeparationInfeasible: no plan keeps the separation (``last_separation`` is "infeasible"; the
+                caller falls back, e.g. to :meth:`brake`).
+        """
+        t0 = time.perf_counter()
+        try:
+            d = self._initial(initial)
+            xd = self._samples(t_c_ns, d, plans, weights, shape_to)
+            coeffs = self._p_mat @ xd + self._g_mat @ d  # (m·(n+1), 4), seconds, segment-major
+            self.last_separation = "off"
+            if self.separation is not None and obstacles:
+                coeffs = self._separate(int(t_c_ns), coeffs, obstacles, previous, own_id)
+            return self._plan(t_c_ns, coeffs)
+        finally:
+            self.last_solve_s = time.perf_counter() - t0
+
+    def _plan(self, t_c_ns: int, coeffs: np.ndarray) -> PiecewisePolynomial:
+        return PiecewisePolynomial(int(t_c_ns), self._segs, coeffs.reshape(-1, self._n1, AXES).transpose(0, 2, 1))
+
+    def _obstacle_samples(self, t_c_ns: int, obstacles: Sequence[Obstacle], velocity: bool) -> np.ndarray:
+        """(J, K, 3) each obstacle's position at the separation samples, or with ``velocity`` (J, K, 2, 3)
+        position and velocity — taken from the samples of x_d already made when the obstacle is a weighted
+        neighbour (the usual case: one fancy index), else sampled in one batch."""
+        sep = self.separation
+        assert sep is not None
+        raw = self._raw
+        ks = [-1] * len(obstacles)
+        if raw is not None and raw[0] == t_c_ns and raw[1] is self._offsets:
+            have = {id(p): k for k, p in enumerate(raw[2])}
+            ks = [have.get(id(o.plan), -1) for o in obstacles]
+            if min(ks) >= 0:
+                rows = np.array(ks)[:, None]
+                return raw[3][rows, self._sep_idx, :2, :3] if velocity else raw[3][rows, self._sep_idx, 0, :3]
+        out = np.empty((len(obstacles), sep.tau_s.size, 2, 3))
+        rest = [n for n, k in enumerate(ks) if k < 0]
+        for n, k in enumerate(ks):
+            if k >= 0:
+                out[n] = raw[3][k, self._sep_idx, :2, :3]
+        out[rest] = _batch_samples([obstacles[n].plan for n in rest], t_c_ns, sep.tau_s, 1)[..., :3]
+        return out if velocity else out[:, :, 0]
+
+    def _linearisation(self, previous: PiecewisePolynomial, t_c_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The previous plan's position and velocity at the separation samples (K, 3) each: one
+        Vandermonde product for a one-segment plan that covers them (this planner's own last plan)."""
+        sep = self.separation
+        assert sep is not None
+        t_rel = (t_c_ns - previous.t0_ns) * 1e-9 + sep.tau_s
+        if previous.n_segments > 1 or t_rel[0] < 0.0:
+            lin = _batch_samples([previous], t_c_ns, sep.tau_s, 1)[0, :, :, :3]
+            return lin[:, 0], lin[:, 1]
+        late = t_rel > previous.duration_s  # beyond its end a plan holds its end value
+        t_rel = np.minimum(t_rel, previous.duration_s)
+        c = previous.coeffs[0, :3, :]  # (3, n1)
+        n1 = c.shape[1]
+        pw = np.empty((t_rel.size, n1))
+        pw[:, 0] = 1.0
+        pw[:, 1:] = t_rel[:, None]
+        np.multiply.accumulate(pw, axis=1, out=pw)
+        dpw = np.zeros_like(pw)
+        dpw[:, 1:] = pw[:, :-1] * np.arange(1, n1)
+        dpw[late] = 0.0
+        return pw @ c.T, dpw @ c.T
+
+    def _separate(self, t_c_ns: int, coeffs: np.ndarray, obstacles: Sequence[Obstacle],
+                  previous: PiecewisePolynomial | None, own_id: int) -> np.ndarray:
+        """The plan's coefficients with the separation rows of agent/separation.py met (eq. 7 + (S))."""
+        sep = self.separation
+        assert sep is not None
+        obs_p = self._obstacle_samples(t_c_ns, obstacles, velocity=False)  # (J, K, 3)
+        radii = [o.radius_m for o in obstacles]
+        p_unc = sep.rows[0] @ coeffs[:, :3]
+        rel = p_unc[None] - obs_p
+        d2 = np.einsum("jka,jka->jk", rel, rel)
+        if max(radii) == 0.0:  # the usual case: one keep distance for all
+            free = d2.min() >= sep.cfg.keep_m**2
+            keep = np.full(len(obstacles), sep.cfg.keep_m)
+        else:
+            keep = sep.cfg.keep_m + np.array(radii)
+            free = bool(np.all(d2 >= (keep * keep)[:, None]))
+        if free:
+            self.last_separation = "free"
+            return coeffs
+        obs_v = self._obstacle_samples(t_c_ns, obstacles, velocity=True)[:, :, 1]
+        lin_p = lin_v = None
+        if previous is not None:
+            lin_p, lin_v = self._linearisation(previous, t_c_ns)
+        try:
+            delta = sep.solve(coeffs, keep, obs_p, obs_v, np.array([o.id for o in obstacles]), own_id, lin_p, lin_v,
+                              p_unc=p_unc)
+        except SeparationInfeasible:
+            self.last_separation = "infeasible"
+            raise
+        self.last_separation = "constrained"
+        if delta is None:
+            return coeffs
+        out = coeffs.copy()
+        out[:, :3] += delta
+        return out
+
+    def brake(self, t_c_ns: int, initial: np.ndarray, previous: PiecewisePolynomial,
+              decel_mps2: float = 2.5) -> PiecewisePolynomial:
+        """The fallback when the separation rows cannot be met: brake to a hover along the previous plan.
+
+        The desired state is the previous plan slowed down, x_d(τ) = x̄(t_c + σ(τ)) with σ′ = 1 − b(τ/T)
+        (b the septic smoothstep), so σ′, σ″, σ‴ start at 1, 0, 0 (no step in x_d up to jerk) and the
+        warp stops at τ = T having covered T/2 of the path; T = 2.1875 ‖v‖ / ``decel_mps2`` (b′ peaks at
+        2.1875) within [0.5 s, t_h]. Solved through the KKT path like any replan (eq. 7 against that x_d).
         """
         t0 = time.perf_counter()
         d = self._initial(initial)
-        xd = self._samples(t_c_ns, d, plans, weights, shape_to)
-        coeffs = self._p_mat @ xd + self._g_mat @ d  # (m·(n+1), 4), seconds, segment-major
-        plan = PiecewisePolynomial(int(t_c_ns), self._segs, coeffs.reshape(-1, self._n1, AXES).transpose(0, 2, 1))
+        K = self._k + 1
+        if K > 5:
+            raise ValueError("brake: the plan's derivatives reach 4 only")
+        speed = float(np.linalg.norm(d[1, :3])) if d.shape[0] > 1 else 0.0
+        T = min(max(2.1875 * speed / decel_mps2, 0.5), self._th)
+        tau = self._nodes_s
+        u = tau / T
+        b = smoothstep_array(u, 3)  # the smoothstep and its first three derivatives in u
+        # σ(τ) = τ − T·B(u), B(u) = ∫₀ᵘ b = 7u⁵ − 14u⁶ + 10u⁷ − 2.5u⁸ (σ = T/2 beyond T)
+        uc = np.clip(u, 0.0, 1.0)
+        sigma = np.where(u < 1.0, tau - T * (7 * uc**5 - 14 * uc**6 + 10 * uc**7 - 2.5 * uc**8), 0.5 * T)
+        s1, s2, s3, s4 = 1.0 - b[:, 0], -b[:, 1] / T, -b[:, 2] / T**2, -b[:, 3] / T**3
+        at = int(t_c_ns) + np.round(sigma * 1e9).astype(np.int64)
+        f = [previous.evaluate(at, r) for r in range(K)]  # f⁽ʳ⁾ at σ, (Q, 4) each
+        c1, c2, c3, c4 = s1[:, None], s2[:, None], s3[:, None], s4[:, None]
+        # Faà di Bruno up to the 4th derivative of f(σ(τ)).
+        xs = [f[0], f[1] * c1, f[2] * c1**2 + f[1] * c2, f[3] * c1**3 + 3 * f[2] * c1 * c2 + f[1] * c3,
+              f[4] * c1**4 + 6 * f[3] * c1**2 * c2 + f[2] * (3 * c2**2 + 4 * c1 * c3) + f[1] * c4] if K == 5 else None
+        if xs is None:
+            raise ValueError("brake: needs kappa of length 4 (derivatives 0..4 of x_d)")
+        xd = np.stack(xs, axis=1).reshape(-1, AXES)  # rows (node q, derivative j)
+        plan = self._plan(t_c_ns, self._p_mat @ xd + self._g_mat @ d)
         self.last_solve_s = time.perf_counter() - t0
         return plan
 
@@ -496,6 +735,53 @@ def _time_us(fn, n: int, prepare=None) -> tuple[np.ndarray, np.ndarray]:
     return wall, cpu
 
 
+def _time_separated(planner: RecedingHorizonPlanner, fleet: dict[int, PiecewisePolynomial],
+                    weights: dict[int, float], at: np.ndarray, slot: np.ndarray, n: int) -> tuple[np.ndarray, str]:
+    """Thread CPU time (µs) of n replans of a follower ``at`` an offset from the leader and asked for
+    ``slot``, among the fleet's plans, every plan an obstacle, fresh plan objects at every call; and the
+    last call's separation status."""
+    t_ns, lead = 3_000_000_000, fleet[1]
+    shape_to = {1: -slot, 3: np.array([0.0, -1.2, 0.0, 0.0]) - slot, 4: np.array([-0.7, -0.6, 0.0, 0.0]) - slot}
+
+    def initial(t: int) -> np.ndarray:
+        d = lead.derivatives(t, 3)
+        d[0] += at
+        return d
+
+    prev = planner.update(t_ns - 50_000_000, initial(t_ns - 50_000_000), fleet, weights, shape_to)
+
+    def prepare(i: int):  # untimed: fresh plan objects, the obstacles made of them, the initial state
+        plans = {j: PiecewisePolynomial(p.t0_ns, p.durations_s, p.coeffs) for j, p in fleet.items()}
+        t = t_ns + (i % 10) * 50_000_000
+        return t, initial(t), plans, [Obstacle(j, p) for j, p in plans.items()]
+
+    def call(_i: int, arg) -> None:
+        t, init, plans, obstacles = arg
+        planner.update(t, init, plans, weights, shape_to, obstacles=obstacles, previous=prev, own_id=2)
+
+    for i in range(20):
+        call(i, prepare(i))
+    _, cpu = _time_us(call, n, prepare)
+    return cpu, planner.last_separation
+
+
+def _bench_separation(config: HorizonConfig | None, fleet: dict[int, PiecewisePolynomial],
+                      weights: dict[int, float], n: int) -> dict[str, np.ndarray]:
+    """Thread CPU time (µs) of the fleet's replan with the separation rows the fleet flies
+    (SeparationConfig's defaults): ``sep_free`` with every robot's plan an obstacle but none within reach
+    (the unconstrained path plus the distance check), ``sep_constrained`` with this robot 0.70 m from
+    robot 4 and asked for a slot 0.35 m from it (rows active: PIQP solves (P) at every call)."""
+    import dataclasses
+
+    planner = RecedingHorizonPlanner(dataclasses.replace(config or HorizonConfig(), separation=SeparationConfig()))
+    far = np.array([-1.4, 0.0, 0.0, 0.0])
+    free, st_free = _time_separated(planner, fleet, weights, far, far, n)
+    con, st_con = _time_separated(planner, fleet, weights, np.array([-0.7, 0.1, 0.0, 0.0]),
+                                  np.array([-0.7, -0.25, 0.0, 0.0]), n)
+    assert (st_free, st_con) == ("free", "constrained"), (st_free, st_con)
+    return {"sep_free_cpu": free, "sep_constrained_cpu": con}
+
+
 def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int = 0) -> dict[str, float]:
     """Time :meth:`RecedingHorizonPlanner.update` (the configuration the fleet flies by default).
 
@@ -528,6 +814,8 @@ def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int =
     fl, fl_cpu = _time_us(lambda i, new: planner.update(3_000_000_000 + (i % 10) * 50_000_000, initial, new, fleet_w,
                                                         shape_to), n, copies(fleet))
 
+    sep = _bench_separation(config, fleet, fleet_w, n)
+
     def pct(x: np.ndarray, q: float) -> float:
         return float(np.percentile(x, q))
 
@@ -539,4 +827,5 @@ def bench_horizon(n: int = 500, config: HorizonConfig | None = None, seed: int =
         "cpu_p50_us": pct(cpu, 50), "cpu_p99_us": pct(cpu, 99),
         "fresh_cpu_p50_us": pct(fresh_cpu, 50), "fresh_cpu_p99_us": pct(fresh_cpu, 99),
         "fleet_cpu_p50_us": pct(fl_cpu, 50), "fleet_cpu_p99_us": pct(fl_cpu, 99),
+        **{f"{k}_{q}_us": pct(v, int(q[1:])) for k, v in sep.items() for q in ("p50", "p99")},
     }

@@ -1,12 +1,13 @@
 """``formflight bench``: speed figures, printed, never asserted (tests check correctness only).
 
 Figures: minimum-snap solve for the 8-keyframe course (equality-only and bounded) and for 1 000
-keyframes (banded); the formation QP; one SE(3) control step and one predictor + SE(3) tick; world step
-per vehicle at N = 1, 4, 16, 64 with the "ideal" and the "lab" plant (CPU time of the stepping thread);
-the lockstep real-time factor of ``single.toml`` through the real processes; the cost of refusing
-garbage (µs per message, per receiving process) and the lockstep real-time factor under a garbage
-flood at several rates (``flood``); the secure profile (mutual TLS through a router with the access
-control) against the plain one (``secure``).
+keyframes (banded); the formation QP (and with the separation rows: inactive, and solved by PIQP;
+docs/formation.md); one SE(3) control step and one predictor + SE(3) tick; world step per vehicle at
+N = 1, 4, 16, 64 with the "ideal" and the "lab" plant (CPU time of the stepping thread); the lockstep
+real-time factor of ``single.toml`` through the real processes; the cost of refusing garbage (µs per
+message, per receiving process) and the lockstep real-time factor under a garbage flood at several
+rates (``flood``); the secure profile (mutual TLS through a router with the access control) against
+the plain one (``secure``).
 """
 
 from __future__ import annotations
@@ -407,6 +408,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                      f"\n{'formation QP, CPU time (µs)':<28} p50 {r['cpu_p50_us']:.0f}  p99 {r['cpu_p99_us']:.0f}  "
                      f"(fresh {r['fresh_cpu_p50_us']:.0f} / {r['fresh_cpu_p99_us']:.0f}, "
                      f"fleet {r['fleet_cpu_p50_us']:.0f} / {r['fleet_cpu_p99_us']:.0f}; preemption excluded)")
+        if "sep_constrained_cpu_p99_us" in r:
+            line += (f"\n{'formation QP + separation (µs)':<28} rows inactive p50 {r['sep_free_cpu_p50_us']:.0f}  "
+                     f"p99 {r['sep_free_cpu_p99_us']:.0f};  constrained (PIQP) p50 "
+                     f"{r['sep_constrained_cpu_p50_us']:.0f}  p99 {r['sep_constrained_cpu_p99_us']:.0f}  "
+                     "(CPU time; target p99 ≤ 1000)")
         show("horizon", r, line)
     if "se3" in want:
         r = bench_se3()
