@@ -31,7 +31,7 @@ from formflight.wire.formation import Shape, confidence_matrix
 from formflight.wire.geometry import quat_to_rot, wrap_angle, yaw_of
 from formflight.wire.poly import PiecewisePolynomial
 from formflight.wire.scenario import Scenario
-from formflight.wire.vehicle import FirmwareGains, mixer_matrix
+from formflight.wire.vehicle import ROTOR_MODE_GAINS, FirmwareGains, mixer_matrix
 
 __all__ = ["AgentCore", "TickOutput", "StateEstimate", "command_path_delay_s"]
 
@@ -128,15 +128,16 @@ class AgentCore:
         if c.k_r is not None or c.k_v is not None:
             gains = PositionGains(k_r=c.k_r or gains.k_r, k_v=c.k_v or gains.k_v, max_tilt_rad=c.max_tilt_rad,
                                   rate_feedback=beta)
-        firmware = FirmwareGains.with_overrides(s.world.k_R, s.world.k_Omega)
+        firmware = FirmwareGains.of_world(s.world)
         # The agent's NOMINAL model of what sits below its loop (the world's vehicle may differ).
         self.inner = InnerLoopModel.from_vehicle(self.params, firmware)
         # (The lead models the firmware's attitude loop; in rotor mode the agent runs that loop itself.)
         self.controller = SE3PositionController(self.params, gains,
                                                 self.inner if c.lead and c.mode == "attitude" else None)
         self.mixer_inv = np.linalg.inv(mixer_matrix(self.params.arm_m, self.params.yaw_coeff_m))
-        # Rotor mode runs the firmware's attitude loop here, with the same gains on the agent's model.
-        self._att_kR, self._att_kW = firmware.absolute(self.params.inertia_kgm2)
+        # Rotor mode runs eq. (2)'s attitude loop here at 100 Hz, with gains for that rate (the firmware's
+        # 1 kHz ones are too fast for a 10 ms hold on 5 ms old, filtered mocap rates).
+        self._att_kR, self._att_kW = ROTOR_MODE_GAINS.absolute(self.params.inertia_kgm2)
         # Latency compensation (attitude mode: the predictor models the firmware's attitude loop).
         self.cmd_delay_ns = int(round(command_path_delay_s(s) * _NS))
         lat_ms = c.state_latency_ms if c.state_latency_ms is not None else s.world.mocap_latency_ms

@@ -103,9 +103,10 @@ class InnerLoopModel:
     @classmethod
     def from_vehicle(cls, params: VehicleParams, gains: FirmwareGains | None = None) -> InnerLoopModel:
         """From the agent's vehicle model and the firmware's attitude gains (roll axis; the gains are
-        inertia-scaled, so the closed roll loop does not depend on J)."""
+        inertia-scaled, so the closed roll loop does not depend on J) and its motor-lag compensation (the
+        rotors then follow the firmware's speed targets with ``gains.rotor_tau_s``, not the motor's τ)."""
         g = gains if gains is not None else FirmwareGains()
-        return cls(mass_kg=float(params.mass_kg), motor_tau_s=float(params.motor_tau_s),
+        return cls(mass_kg=float(params.mass_kg), motor_tau_s=g.rotor_tau_s(params.motor_tau_s),
                    omega2_rad_s2=0.5 * float(g.k_R[0]), damping_per_s=float(g.k_Omega[0]))
 
     def tilt_response(self, s: np.ndarray, rate_feedforward: float = 0.0) -> np.ndarray:
@@ -137,7 +138,7 @@ class PredictorConfig:
     """
 
     sample_period_s: float = 0.01
-    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 2.0)
+    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 4.0)
     disturbance_max_mps2: float = 3.0
     effectiveness_range: tuple[float, float] = (0.7, 1.4)
     drag_rate: float = 0.3

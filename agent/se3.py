@@ -126,18 +126,19 @@ class PositionGains:
             paper's eq. (2), where Ω_d follows the plan's jerk only. It takes phase lag out of the
             attitude loop beneath (docs/control.md); it needs the predicted acceleration.
 
-    Defaults (what the fleet flies, ``[control]`` in wire/scenario.py): ω_n = 3 rad/s, ζ = 1.1 for a
-    0.5 kg vehicle (k_r = m ω_n², k_v = 2 ζ ω_n m), β = 0.5. Chosen for the delay margin: with the
-    firmware's attitude loop and the 50 ms motor lag beneath, the loop at the plant input keeps a
-    phase margin of 36° and a delay margin of 108 ms (docs/control.md; agent/margins.py).
+    Defaults (what the fleet flies, ``[control]`` in wire/scenario.py): ω_n = 5 rad/s, ζ = 0.9 for a
+    0.5 kg vehicle (k_r = m ω_n², k_v = 2 ζ ω_n m), β = 0.7. Chosen for the margins with the firmware's
+    attitude loop beneath (ω_a = 25 rad/s, ζ 0.8, motor-lag compensation to 15 ms) and the disturbance
+    pole at 4 /s: delay margin ≥ 60 ms, phase margin ≥ 26°, gain margin ≥ 4.8 dB at the lab's delays and
+    the issue's 45 + 10 ms (docs/control.md §4; agent/margins.py).
     """
 
-    k_r: tuple[float, float, float] = (4.5, 4.5, 4.5)
-    k_v: tuple[float, float, float] = (3.3, 3.3, 3.3)
+    k_r: tuple[float, float, float] = (12.5, 12.5, 12.5)
+    k_v: tuple[float, float, float] = (4.5, 4.5, 4.5)
     max_tilt_rad: float = 0.8
     thrust_min_n: float = 0.0
     thrust_max_n: float | None = None
-    rate_feedback: float = 0.5
+    rate_feedback: float = 0.7
 
     def __post_init__(self) -> None:
         if len(self.k_r) != 3 or len(self.k_v) != 3:
@@ -153,7 +154,7 @@ class PositionGains:
 
     @classmethod
     def from_bandwidth(
-        cls, mass_kg: float, omega_n: float = 3.0, zeta: float = 1.1, **kwargs: float
+        cls, mass_kg: float, omega_n: float = 5.0, zeta: float = 0.9, **kwargs: float
     ) -> PositionGains:
         """Gains giving each axis the error dynamics ë + 2ζω_n ė + ω_n² e = 0 for a vehicle of ``mass_kg``."""
         k_r = mass_kg * omega_n**2

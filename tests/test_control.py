@@ -131,7 +131,8 @@ def test_observer_gains_place_the_poles():
 
 def test_inner_loop_model_matches_the_firmware_tilt_response():
     """The nominal model the predictor runs reproduces the world's attitude loop + motors: a 0.1 rad
-    pitch step in hover, compared with MuJoCo + firmware over 0.4 s (measured max gap 0.76 % of the step)."""
+    pitch step in hover, compared with MuJoCo + firmware (motor-lag lead included) over 0.4 s (measured max gap
+    1.54 % of the step: the lead acts on rotor speed, thrust goes as its square)."""
     from formflight.world.core import WorldCore
     from formflight.world.mocap import MocapConfig
 
@@ -153,7 +154,7 @@ def test_inner_loop_model_matches_the_firmware_tilt_response():
         R = core.data.xmat[1].reshape(3, 3)
         b = model.thrust_axis()
         gap = max(gap, abs(math.atan2(R[0, 2], R[2, 2]) - math.atan2(b[0], b[2])))
-    assert gap < 0.0115 * th
+    assert gap < 0.023 * th
 
 
 def _synthetic_flight(kappa=1.1, d=(0.3, -0.2), delay_ms=45, jitter_ms=5, loss=0.1, seconds=8.0, seed=3,
@@ -280,7 +281,9 @@ def test_command_path_delay_from_the_emulated_radio():
     # zigbee: 5 ms + U[0, 5 ms] (mean 2.5) + airtime of one command at 57.6 kbps
     assert 0.0075 + 0.008 < command_path_delay_s(s) < 0.0075 + 0.025
     assert command_path_delay_s(load_scenario("single", ["control.cmd_delay_ms=7"])) == pytest.approx(0.007)
-    assert command_path_delay_s(load_scenario("single")) == 0.0
+    # single.toml flies the lab: its ZigBee radio, 7.8 ms + U[0, 5] ms (docs/plant.md); none in "ideal".
+    assert command_path_delay_s(load_scenario("single")) == pytest.approx(0.0103)
+    assert command_path_delay_s(load_scenario("single", ['world.preset="ideal"'])) == 0.0
 
 
 # ----------------------------------------------------------------------------- position loop pieces
@@ -339,25 +342,30 @@ def test_lead_through_the_inner_loop_tracks_the_plan_force():
 
 
 def test_gains_give_the_stated_margins():
-    """docs/control.md: at the plant input, x/y axis, ω_n = 3, ζ = 1.1, β = 0.5, observer (30, 30, 2):
-    PM 36°, delay margin 108 ms with the nominal delays; PM 31°, 105 ms, GM 5.8 dB with 45 + 10 ms
-    compensated; z 33°, 110 ms. The paper's loop at the old gains (ω_n = 5, no predictor) has 28 ms,
-    and none left at 45 + 10 ms."""
+    """docs/control.md §4: at the plant input, x/y axis, ω_n = 5, ζ = 0.9, β = 0.7, observer (30, 30, 4), the
+    firmware's loop beneath (ω_a = 25 rad/s, ζ 0.8, rotors at 15 ms): PM 33°, delay margin 66 ms, GM 6.8 dB
+    with the nominal delays; PM 26°, 61 ms, GM 4.8 dB with 45 + 10 ms compensated; z 27°, 65 ms. The
+    requirement: delay margin ≥ 55 ms, PM ≥ 25°, GM ≥ 4.5 dB. The same gains on the former firmware
+    (ω_a = 15 rad/s behind the 50 ms lag) fail it, and the paper's loop (no predictor) has 28 ms."""
     g = PositionGains.from_bandwidth(0.5)
-    assert g.k_r == pytest.approx((4.5,) * 3) and g.k_v == pytest.approx((3.3,) * 3) and g.rate_feedback == 0.5
-    inner = InnerLoopModel()
-    kp, kv = 9.0, 6.6
-    xy = lambda s: inner.tilt_response(s, 0.5)  # noqa: E731
-    obs = (30.0, 30.0, 2.0)
+    assert g.k_r == pytest.approx((12.5,) * 3) and g.k_v == pytest.approx((4.5,) * 3) and g.rate_feedback == 0.7
+    inner = InnerLoopModel.from_vehicle(VehicleParams())
+    assert inner.motor_tau_s == 0.015 and inner.omega2_rad_s2 == 625.0 and inner.damping_per_s == 40.0
+    kp, kv = 25.0, 9.0
+    xy = lambda s: inner.tilt_response(s, 0.7)  # noqa: E731
+    obs = (30.0, 30.0, 4.0)
     nom = axis_margins(kp, kv, obs, xy, LoopDelays())
     lat = axis_margins(kp, kv, obs, xy, LoopDelays(state_s=0.045, cmd_s=0.010))
     z = axis_margins(kp, kv, obs, inner.thrust_response, LoopDelays(state_s=0.045, cmd_s=0.010))
-    assert nom.phase_deg > 34.0 and nom.delay_s > 0.100 and nom.modulus > 0.5
-    assert lat.phase_deg > 30.0 and lat.delay_s > 0.100 and lat.gain_db > 5.5
-    assert z.phase_deg > 30.0 and z.delay_s > 0.100
-    old = axis_margins(25.0, 9.0, (30.0, 30.0, 1.0), inner.tilt_response, LoopDelays(), predict=False)
+    assert nom.phase_deg > 32.0 and nom.delay_s > 0.064 and nom.gain_db > 6.5 and nom.modulus > 0.45
+    assert lat.phase_deg > 25.0 and lat.delay_s > 0.055 and lat.gain_db > 4.5
+    assert z.phase_deg > 25.0 and z.delay_s > 0.055
+    before = InnerLoopModel()  # the former firmware: 450 / 31.5 behind the 50 ms lag
+    old_fw = axis_margins(kp, kv, obs, lambda s: before.tilt_response(s, 0.7), LoopDelays(state_s=0.045, cmd_s=0.010))
+    assert old_fw.delay_s < 0.055 and old_fw.gain_db < 4.5
+    old = axis_margins(25.0, 9.0, (30.0, 30.0, 1.0), before.tilt_response, LoopDelays(), predict=False)
     assert 0.02 < old.delay_s < 0.035
-    old_lat = axis_margins(25.0, 9.0, (30.0, 30.0, 1.0), inner.tilt_response,
+    old_lat = axis_margins(25.0, 9.0, (30.0, 30.0, 1.0), before.tilt_response,
                            LoopDelays(state_s=0.045, cmd_s=0.010), predict=False)
     assert old_lat.phase_deg < 0.0
 
@@ -366,43 +374,55 @@ def test_gains_give_the_stated_margins():
 
 
 def test_single_baseline_is_not_worse():
-    """single.toml, 16 s: leader median 0.02 cm, p95 0.05 cm measured (0.26 / 0.52 cm before)."""
+    """single.toml (the lab plant), 16 s: leader median 0.28 cm, p95 0.63 cm measured (1.06 / 2.42 cm with the
+    former firmware and gains; 4.89 cm with the paper's eq. (2) before issue 10)."""
     err, _ = _fly("single")
-    assert np.median(err[1]) < 0.0004 and np.percentile(err[1], 95) < 0.0007
+    assert np.median(err[1]) < 0.0042 and np.percentile(err[1], 95) < 0.0095
 
 
 def test_single_with_latency_and_command_loss():
-    """40 ms (+0-5 ms) state latency, 10 ms command delay, 10 % command loss: median 0.03 cm, p95 0.08 cm
-    measured (issue target ≤ 3 cm; 33.5 cm before). Without the predictor the same gains give 2.2 cm."""
+    """Lab plant + 40 ms (+0-5 ms) state latency, 10 ms command delay, 10 % command loss: median 0.35 cm,
+    p95 0.77 cm measured (issue target ≤ 3 cm; 33.5 cm before). Without the predictor: 2.19 cm."""
     err, _ = _fly("single", LATENCY)
-    assert np.median(err[1]) < 0.0005 and np.percentile(err[1], 95) < 0.0012
+    assert np.median(err[1]) < 0.0053 and np.percentile(err[1], 95) < 0.0115
     err, _ = _fly("single", (*LATENCY, "control.predict=false"))
     assert np.median(err[1]) > 0.015
 
 
 def test_single_with_a_heavier_vehicle():
-    """The vehicle 10 % heavier than the model: median 0.17 cm, p95 0.35 cm measured (target ≤ 1 cm;
+    """Lab plant, the vehicle 10 % heavier than the model: median 0.24 cm, p95 0.48 cm measured (target ≤ 1 cm;
     a steady 3.9 cm before)."""
     err, _ = _fly("single", ("robot[0].world_vehicle={mass_kg=0.55}",))
-    assert np.median(err[1]) < 0.0026 and np.percentile(err[1], 95) < 0.0053
+    assert np.median(err[1]) < 0.0036 and np.percentile(err[1], 95) < 0.0072
 
 
 def test_measured_delay_margin():
-    """Unmodelled command delay (the predictor told 0 ms): 110 ms still flies (p95 2.2 cm), 120 ms
-    does not (p95 13 cm and growing) — the analysis says 105-108 ms."""
-    err, _ = _fly("single", ("netem.vehicle.cmd={delay_ms=110}", "control.cmd_delay_ms=0"))
-    assert np.percentile(err[1], 95) < 0.033
-    err, _ = _fly("single", ("netem.vehicle.cmd={delay_ms=120}", "control.cmd_delay_ms=0"))
+    """Unmodelled command delay (the predictor told 0 ms): 70 ms still flies (p95 0.44 cm), 80 ms does not
+    (p95 18 cm and growing; 74 ms rings at p95 2.2 cm) — the analysis says 66 ms (x, y) and 71 ms (z)."""
+    err, _ = _fly("single", ("netem.vehicle.cmd={delay_ms=70}", "control.cmd_delay_ms=0"))
+    assert np.percentile(err[1], 95) < 0.0066
+    err, _ = _fly("single", ("netem.vehicle.cmd={delay_ms=80}", "control.cmd_delay_ms=0"))
     assert np.percentile(err[1], 95) > 0.05
 
 
 def test_formation_fastest_speed_trial():
-    """paper/speed_course.toml at 9 s (3.47 m/s, 6.24 m/s² planned), with the lab's latency and command
-    loss: every robot's p95 0.51-0.58 cm, worst pair's shape RMS 0.16 cm measured (targets 10 / 5 cm)."""
+    """paper/speed_course.toml (the lab plant) at 9 s (3.47 m/s, 6.24 m/s² planned), with 40 ms state latency
+    and 10 % command loss on top: every robot's p95 4.25-4.60 cm, worst pair's shape RMS 0.56 cm measured
+    (targets 10 / 5 cm; 8.2-9.2 cm and 2.53 cm with the former firmware and gains, without the latency)."""
     err, shape = _fly("paper/speed_course", LATENCY)
     for i, e in err.items():
-        assert np.percentile(e, 95) < 0.009, i
-    assert max(shape.values()) < 0.0025
+        assert np.percentile(e, 95) < 0.069, i
+    assert max(shape.values()) < 0.0085
+
+
+def test_formation_in_wind_with_gusts():
+    """formation.toml (the lab plant) in 3 m/s of wind with 1 m/s Dryden gusts: leader median 2.69 cm, worst
+    robot median 2.69 cm, worst pair's shape RMS 2.64 cm measured (targets ≤ 3 cm and ≤ 3 cm; 7.0 cm and
+    5.4 cm with the former firmware and gains). A gust is a force the agent cannot see coming: what is left
+    is the disturbance observer's 4 /s and the position loop's 5 rad/s against ~0.5 m/s² of gust drag."""
+    err, shape = _fly("formation", ("world.wind.mean_mps=[3, 0, 0]", "world.wind.gust_std_mps=1.0"))
+    assert max(np.median(e) for e in err.values()) < 0.03
+    assert max(shape.values()) < 0.03
 
 
 @pytest.mark.parametrize("override, path", [

@@ -206,7 +206,7 @@ def closed_loop(s: Scenario, aero: bool, trial: str = "", rtol: float = 1e-6) ->
     gains = PositionGains.from_bandwidth(v.mass_kg)  # as the agent does (agent/core.py)
     if s.control.k_r or s.control.k_v:
         gains = PositionGains(k_r=s.control.k_r or gains.k_r, k_v=s.control.k_v or gains.k_v)
-    fw_gains = FirmwareGains.with_overrides(s.world.k_R, s.world.k_Omega)
+    fw_gains = FirmwareGains.of_world(s.world)
     p0, yaw0 = tuple(kf[0, :3]), float(kf[0, 3])
     core = _airborne_core(v, world, p0, yaw0, fw_gains)
     rp, st = _rotorpy_vehicle(v, world, p0, yaw0, aero, rtol)

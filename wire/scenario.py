@@ -355,6 +355,7 @@ class WorldConfig:
     cmd_timeout_s: float = 0.25
     k_R: tuple[float, float, float] | None = None  # firmware attitude gains (N·m/rad); None: defaults
     k_Omega: tuple[float, float, float] | None = None
+    motor_comp_tau_s: float | None = None  # firmware motor-lag compensation: rotor response (s); None: default
     collisions: bool = True
     vehicle_links: bool | None = None  # the preset's command/state links when [netem.vehicle] is absent
     rotor: RotorConfig = field(default_factory=RotorConfig)
@@ -378,22 +379,25 @@ class WorldConfig:
             raise ScenarioError(f"{p}.mocap_latency_ms: {self.mocap_latency_ms} ms is beyond the 500 ms buffer")
         positive(f"{p}.mocap_vel_cutoff_hz", self.mocap_vel_cutoff_hz)
         positive(f"{p}.cmd_timeout_s", self.cmd_timeout_s)
+        if self.motor_comp_tau_s is not None and not 0.0 <= self.motor_comp_tau_s <= 1.0:
+            raise ScenarioError(f"{p}.motor_comp_tau_s: must be in [0, 1] s (0: no compensation), "
+                                f"got {self.motor_comp_tau_s}")
 
 
 @dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float = 100.0
     mode: str = "attitude"  # "attitude": firmware runs the attitude loop; "rotor": the agent does (slower)
-    omega_n_rad_s: float = 3.0  # position loop: ë + 2ζω_n ė + ω_n² e = 0 (docs/control.md)
-    zeta: float = 1.1
+    omega_n_rad_s: float = 5.0  # position loop: ë + 2ζω_n ė + ω_n² e = 0 (docs/control.md)
+    zeta: float = 0.9
     k_r: tuple[float, float, float] | None = None  # position gains (N/m); None: from omega_n_rad_s, zeta
     k_v: tuple[float, float, float] | None = None  # velocity gains (N·s/m)
-    rate_feedback: float = 0.5  # β: share of the feedback's derivative fed forward as Ω_d
+    rate_feedback: float = 0.7  # β: share of the feedback's derivative fed forward as Ω_d
     # Latency compensation and disturbance observer (agent/predictor.py, docs/control.md).
     predict: bool = True  # predict the state to when the command acts; false: the paper's eq. (2) as is
     cmd_delay_ms: float | None = None  # command path delay the agent assumes; None: from [netem.vehicle].cmd
     state_latency_ms: float | None = None  # age of a sample at measured_ns; None: world.mocap_latency_ms
-    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 2.0)  # (p, v, d) error poles, 1/s
+    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 4.0)  # (p, v, d) error poles, 1/s
     disturbance_max_mps2: float = 3.0  # anti-windup clamp of the disturbance estimate, per axis
     drag_rate: float = 0.3  # share of the integral's velocity-correlated correction learnt as drag D v
     lead: bool = True  # send the plan's force ahead of the inner loop's lag (motors, attitude loop)

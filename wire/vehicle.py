@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VehicleParams", "FirmwareGains", "GRAVITY_MPS2", "mixer_matrix"]
+__all__ = ["VehicleParams", "FirmwareGains", "ROTOR_MODE_GAINS", "GRAVITY_MPS2", "mixer_matrix"]
 
 GRAVITY_MPS2 = 9.81
 
@@ -47,28 +47,56 @@ def mixer_matrix(arm_m: float, yaw_coeff_m: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FirmwareGains:
-    """Attitude gains of eq. (2), scaled by inertia: M = J(−k_R e_R − k_Ω e_Ω) + Ω × JΩ.
+    """Attitude gains of eq. (2), scaled by inertia: M = J(−k_R e_R − k_Ω e_Ω) + Ω × JΩ, and the
+    firmware's motor-lag compensation.
 
     ``k_R`` is in rad/s² per unit of e_R, ``k_Omega`` in 1/s (the absolute gains in N·m/rad and
     N·m·s/rad are J·k_R and J·k_Omega). Near R_d, e_R ≈ θ/2 (θ the rotation vector of R_dᵀR), so a
-    roll/pitch axis behaves as θ̈ = −(k_R/2)θ − k_Ω θ̇ driving a 50 ms motor lag. The defaults place
-    it at ω_n = 15 rad/s, ζ = 1.05 (k_R = 2·15², k_Ω = 2·1.05·15): a 0.3 rad step settles to 2 % in
-    0.44 s with 0.5 % overshoot in the full simulation (0.49 s / 1.3 % with 30 % more inertia than the
-    gains assume). Yaw is slower (ω_n = 6 rad/s, ζ = 1; a 0.5 rad yaw step settles in ≈ 1 s) to respect
-    its small authority.
+    roll/pitch axis behaves as θ̈ = −(k_R/2)θ − k_Ω θ̇ driving the rotors' lag.
+
+    ``motor_comp_tau_s`` (τ_c): the firmware leads its rotor speed commands through a model of the
+    motors' first-order lag (the datasheet's ``motor_tau_s``, 50 ms) so that the rotors follow the
+    mixer's speed targets with τ_c instead (``world.firmware``; None or ≥ motor_tau_s: no lead).
+
+    The defaults (docs/control.md §4a, measured in the lab plant): τ_c = 15 ms and roll/pitch at
+    ω_n = 25 rad/s, ζ = 0.8 (k_R = 2·25², k_Ω = 2·0.8·25) — closed-loop poles −20.4 ± 34.6j, −25.9: a
+    0.1 rad step reaches 90 % in 101 ms with 1 % overshoot and settles to 2 % in 118 ms (ideal plant).
+    Before (ω_n = 15, ζ = 1.05, no lead: poles −8.5 and −5.8 ± 22.3j behind the 50 ms lag) it took
+    192 / 435 ms, and in the lab plant reached only 81 % of the step after 0.2 s. Yaw is slower
+    (ω_n = 6 rad/s, ζ = 1) to respect its small authority.
     """
 
-    k_R: tuple[float, float, float] = (450.0, 450.0, 72.0)
-    k_Omega: tuple[float, float, float] = (31.5, 31.5, 12.0)
+    k_R: tuple[float, float, float] = (1250.0, 1250.0, 72.0)
+    k_Omega: tuple[float, float, float] = (40.0, 40.0, 12.0)
+    motor_comp_tau_s: float | None = 0.015
 
     @classmethod
-    def with_overrides(cls, k_R=None, k_Omega=None) -> FirmwareGains:
-        """The defaults with any gain given in the scenario (``world.k_R``, ``world.k_Omega``) in place."""
+    def with_overrides(cls, k_R=None, k_Omega=None, motor_comp_tau_s=None) -> FirmwareGains:
+        """The defaults with any gain given in the scenario (``world.k_R``, ``world.k_Omega``,
+        ``world.motor_comp_tau_s``) in place."""
         d = cls()
         return cls(k_R=tuple(k_R) if k_R is not None else d.k_R,
-                   k_Omega=tuple(k_Omega) if k_Omega is not None else d.k_Omega)
+                   k_Omega=tuple(k_Omega) if k_Omega is not None else d.k_Omega,
+                   motor_comp_tau_s=float(motor_comp_tau_s) if motor_comp_tau_s is not None else d.motor_comp_tau_s)
+
+    @classmethod
+    def of_world(cls, world) -> FirmwareGains:
+        """The gains a scenario's ``[world]`` table configures (its ``k_R``, ``k_Omega``, ``motor_comp_tau_s``)."""
+        return cls.with_overrides(world.k_R, world.k_Omega, world.motor_comp_tau_s)
+
+    def rotor_tau_s(self, motor_tau_s: float) -> float:
+        """The time constant the rotor speeds follow the firmware's speed targets with: the motor's own
+        ``motor_tau_s``, or the faster one its motor-lag compensation gives."""
+        c = self.motor_comp_tau_s
+        return float(motor_tau_s) if c is None or c <= 0.0 or c >= motor_tau_s else float(c)
 
     def absolute(self, inertia_kgm2: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(k_R in N·m/rad, k_Ω in N·m·s/rad) for a vehicle of diagonal inertia ``inertia_kgm2``."""
         j = np.asarray(inertia_kgm2, dtype=float)
         return j * np.asarray(self.k_R, dtype=float), j * np.asarray(self.k_Omega, dtype=float)
+
+
+# The attitude loop of eq. (2) when the agent runs it (``control.mode = "rotor"``): at 100 Hz on mocap
+# attitude and filtered rates 5 ms old it keeps the firmware's former gains (ω_n = 15 rad/s, ζ = 1.05),
+# which that loop tolerates; the firmware's own 1 kHz gains (25 rad/s) diverge there (docs/control.md).
+ROTOR_MODE_GAINS = FirmwareGains(k_R=(450.0, 450.0, 72.0), k_Omega=(31.5, 31.5, 12.0), motor_comp_tau_s=None)

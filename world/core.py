@@ -123,6 +123,7 @@ class WorldCore:
             FirmwareConfig(cmd_timeout_s=cmd_timeout_s),
             k_F=self.plant.k_F_nominal,
             omega_min_radps=self.plant.omega_min,
+            dt_s=TIMESTEP_S,
         )
         self.mocap = MocapEmulator(n, mocap if mocap is not None else MocapConfig(), rng
                                    if rng is not None else np.random.default_rng(0))
@@ -173,6 +174,7 @@ class WorldCore:
         The onboard estimator is put at the new truth (the vehicle was there all along)."""
         if rotor_thrust_n is not None:
             self.plant.set_rotor_thrust(idx, rotor_thrust_n)
+            self.firmware.set_rotor_speeds(idx, self.plant.omega[idx])
         if p is not None:
             self._qpos[idx, 0:3] = np.asarray(p, dtype=float)
         if q is not None:

@@ -17,7 +17,7 @@ def build_core(s: Scenario) -> WorldCore:
     """The simulation core for a scenario (pure; also used by tests and the bench): the world's vehicle
     parameters, the [world] plant tables resolved against ``world.preset``, streams from ``fleet.seed``."""
     robots = s.vehicle_robots
-    gains = FirmwareGains.with_overrides(s.world.k_R, s.world.k_Omega)
+    gains = FirmwareGains.of_world(s.world)
     mocap = MocapConfig(rate_hz=s.world.mocap_hz, noise_pos_m=s.world.mocap_noise_m,
                         noise_att_rad=s.world.mocap_att_noise_rad, latency_ms=s.world.mocap_latency_ms,
                         velocity_cutoff_hz=s.world.mocap_vel_cutoff_hz,

@@ -113,6 +113,7 @@ class Firmware:
         cmd_timeout_s: float | None = None,
         k_F: float | np.ndarray = 5.57e-6,
         omega_min_radps: float | np.ndarray = 0.0,
+        dt_s: float = 1e-3,
     ) -> None:
         if len(params) == 0:
             raise ValueError("need at least one vehicle")
@@ -167,8 +168,24 @@ class Firmware:
         self._timeout_ns = int(round(cfg.cmd_timeout_s * 1e9))
         self._no_stale = np.zeros(n, dtype=bool)
         self._wrench4 = np.zeros((n, 4, 1))
+        # Motor-lag compensation: the firmware's model of each rotor's speed (the nominal first-order lag
+        # of the datasheet's motor_tau_s, stepped like the motor controllers) and the lead that makes the
+        # modelled speed follow its target with the faster time constant of gains.rotor_tau_s.
+        tau = np.array([p.motor_tau_s for p in params], dtype=float)
+        tau_c = np.array([self.gains.rotor_tau_s(t) for t in tau])
+        self._motor_a = (1.0 - np.exp(-dt_s / tau))[:, None]
+        self._lead = ((1.0 - np.exp(-dt_s / tau_c))[:, None] / self._motor_a)
+        self._compensate = bool(np.any(tau_c < tau))
+        self.omega_model = np.zeros((n, 4))  # the firmware's model of the rotor speeds (rad/s)
+        self._omega_max4 = self.omega_max[:, None]
+        self._omega_min4 = self.omega_min[:, None]
         self._dirty = True
         self._refresh()
+
+    def set_rotor_speeds(self, idx: int, omega) -> None:
+        """The rotors of vehicle ``idx`` are spinning at ``omega`` (4,) rad/s (an airborne start): the
+        motor-lag compensation's model starts there."""
+        self.omega_model[idx] = np.broadcast_to(np.asarray(omega, dtype=float), (4,))
 
     # ------------------------------------------------------------------ commands
     @property
@@ -324,6 +341,19 @@ class Firmware:
         elif self._any_off_fresh:
             u[self._off_fresh] = 0.0
         self.rotor_setpoint_n = u
-        # ω_c = √(f / k_F) with the nominal coefficient; a stopped motor (u = 0) is commanded 0.
-        self.speed_cmd = np.sqrt(u * self._inv_kF4)
+        # ω_t = √(f / k_F) with the nominal coefficient; a stopped motor (u = 0) is commanded 0.
+        target = np.sqrt(u * self._inv_kF4)
+        if self._compensate:
+            # Lead on the speed command: ω_c = ω̂ + g (ω_t − ω̂), g = (1 − e^{−dt/τ_c})/(1 − e^{−dt/τ}), so that
+            # the modelled speed ω̂ (and the real one, as far as the model holds) follows ω_t with τ_c instead
+            # of τ; ω_c within the motor's [ω_min, ω_max], and ω̂ advanced with the command actually sent.
+            om = self.omega_model
+            cmd = target - om
+            cmd *= self._lead
+            cmd += om
+            np.minimum(np.maximum(cmd, self._omega_min4), self._omega_max4, out=cmd)
+            cmd[u <= 0.0] = 0.0
+            om += self._motor_a * (cmd - om)
+            target = cmd
+        self.speed_cmd = target
         return self.speed_cmd
