@@ -39,23 +39,6 @@ _NS = 1_000_000_000
 _CLEAR_OF_GROUND_M = 0.15  # above its ground height a taking-off robot counts as airborne
 
 
-def _emulated_command_link(s: Scenario):
-    """The LinkParams of the command radio the world emulates for this scenario, or None."""
-    try:  # the parser moved to wire/ with the lab plant; before it, netem's own
-        from formflight.wire.netem_config import vehicle_links_from_mapping
-    except ImportError:
-        from formflight.netem.link import vehicle_links_from_mapping
-    if s.netem and "vehicle" in s.netem:
-        return vehicle_links_from_mapping(s.netem).get("cmd")
-    try:  # the "lab" preset's radio, when [netem.vehicle] is absent (world/presets.py, with the lab plant)
-        from formflight.world.presets import LAB_LINKS, resolve_world
-    except ImportError:
-        return None
-    if resolve_world(s.world).vehicle_links:
-        return vehicle_links_from_mapping({"vehicle": LAB_LINKS}).get("cmd")
-    return None
-
-
 def command_path_delay_s(s: Scenario) -> float:
     """The command path delay the agent assumes (s): ``control.cmd_delay_ms`` if given, else the
     expected delay of the emulated command radio (``[netem.vehicle].cmd``, or the "lab" preset's
@@ -64,7 +47,7 @@ def command_path_delay_s(s: Scenario) -> float:
     """
     if s.control.cmd_delay_ms is not None:
         return s.control.cmd_delay_ms * 1e-3
-    cmd = _emulated_command_link(s)
+    cmd = s.vehicle_links.get("cmd")  # [netem.vehicle].cmd, or the lab preset's radio
     if cmd is None:
         return 0.0
     from formflight.wire.messages import Command

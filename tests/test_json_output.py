@@ -30,7 +30,7 @@ def _numbers_only(x: object, path: str = "") -> None:
 
 def test_bench_json_is_numbers():
     res = _json("bench", "--only", "se3", "--only", "minsnap", "--json")
-    assert set(res) == {"se3", "minsnap"}
+    assert set(res) == {"se3", "control_tick", "minsnap"}  # --only se3 also times the predictor + SE(3) tick
     _numbers_only(res)
     assert 0 < res["se3"]["p50_us"] < 1000 and 0 < res["minsnap"]["eq_median_us"] < 100_000
 
@@ -38,7 +38,7 @@ def test_bench_json_is_numbers():
 def test_experiment_list_json():
     res = _json("experiment", "speed", "--list", "--json", "--set", "fleet.seed=3")
     (exp,) = res["experiments"]
-    assert exp["study"] == "speed" and exp["base"].endswith("formation.toml")
+    assert exp["study"] == "speed" and exp["base"].endswith("paper/speed_course.toml")
     assert [t["name"] for t in exp["trials"]][:2] == ["T32", "T24"]
     assert exp["trials"][0]["overrides"] == ["leader.duration_s=32.0", "fleet.seed=3"]
     assert [e["study"] for e in _json("experiment", "paper", "--list", "--json")["experiments"]] == \

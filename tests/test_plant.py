@@ -63,7 +63,7 @@ def test_presets_resolve_every_key_and_pass_the_scenario_checks():
         assert is_resolved(w)
         for k in ("rotor", "aero", "wind", "interaction", "imu", "estimator", "battery", "spread"):
             getattr(w, k)._check(f"world.{k}")  # the preset's own values are in range
-    assert WorldConfig().preset == "ideal"  # the code-level default stays "ideal"
+    assert WorldConfig().preset == "lab"  # a scenario that leaves it out flies the lab (docs/decisions.md)
     s = load_scenario("single", ['world.preset="lab"', "world.wind.gust_std_mps=0.3", "world.spread.mass=0"])
     w = resolve_world(s.world)
     assert w.wind.gust_std_mps == 0.3 and w.spread.mass == 0.0 and w.aero.k_d == 1.19e-4 and w.vehicle_links
@@ -104,7 +104,8 @@ def test_lab_vehicle_links_default_and_overrides():
     off = VehicleLinks.from_scenario(load_scenario("single", ['world.preset="lab"', "world.vehicle_links=false"]),
                                      [1])
     assert off.cmd is None and off.state is None
-    assert VehicleLinks.from_scenario(load_scenario("single"), [1]).cmd is None  # ideal: none
+    assert VehicleLinks.from_scenario(load_scenario("single", ['world.preset="ideal"']), [1]).cmd is None  # none
+    assert VehicleLinks.from_scenario(load_scenario("single"), [1]).cmd is not None  # single.toml flies the lab
     given = VehicleLinks.from_scenario(load_scenario("single", ['world.preset="lab"',
                                                                 "netem.vehicle.cmd.delay_ms=3.0"]), [1])
     assert given.cmd.config.params(1, 0).delay_ms == 3.0 and given.state is None  # [netem.vehicle] wins

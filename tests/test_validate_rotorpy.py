@@ -55,9 +55,10 @@ def test_closed_loop_tracking_agrees_on_the_paper_course():
     # The Sect. 5.2 course of single.toml in 6 s (the speed study's T6 trial on the shipped course).
     s = load_scenario("single", ["leader.duration_s=6.0"])
     r = closed_loop(s, aero=True, trial="T6")
-    # measured with the delay-margin gains (docs/control.md; the bare SE(3) loop, no predictor): ours
-    # 3.655 cm median / 4.324 cm p95, RotorPy 3.658 / 4.328 (peak 1.79 m/s, 5.5 m/s²); 1.37 cm without aero
+    # measured with the fleet's gains (docs/control.md: ω_n = 5, the firmware at 25 rad/s with its motor-lag
+    # lead; the bare SE(3) loop, no predictor): ours 1.865 cm median / 2.427 cm p95, RotorPy 1.862 / 2.411
+    # (peak 1.79 m/s, 5.5 m/s²); 0.28 cm without aero
     assert r.peak_speed_mps > 1.5 and r.peak_accel_mps2 > 5.0
-    assert abs(r.ours_median_m - r.rotorpy_median_m) < 4.2e-5
-    assert abs(r.ours_p95_m - r.rotorpy_p95_m) < 7e-5
-    assert 0.0244 < r.ours_median_m < 0.055  # the aerodynamics' share: 1.37 cm without them
+    assert abs(r.ours_median_m - r.rotorpy_median_m) < 3.5e-5
+    assert abs(r.ours_p95_m - r.rotorpy_p95_m) < 2.4e-4
+    assert 0.0124 < r.ours_median_m < 0.028  # the aerodynamics' share: 0.28 cm without them

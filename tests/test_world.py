@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from formflight.wire.geometry import quat_exp, quat_log, quat_multiply
 from formflight.wire.geometry import quat_to_rot as quat_to_rotmat
-from formflight.wire.vehicle import GRAVITY_MPS2, VehicleParams, mixer_matrix
+from formflight.wire.vehicle import GRAVITY_MPS2, FirmwareGains, VehicleParams, mixer_matrix
 from formflight.world.aero import RotorAero
 from formflight.world.core import WorldCore, bench_world
 from formflight.world.firmware import Firmware, FirmwareConfig, attitude_errors
@@ -123,11 +123,13 @@ def test_attitude_step_settles():
     outside = np.nonzero(np.abs(rolls - th) > 0.02 * th)[0]
     settle_s = (outside[-1] + 1) * 1e-3
     overshoot = rolls.max() / th - 1.0
-    assert 0.2 < settle_s < 0.5, settle_s  # measured 0.436 s
-    assert overshoot < 0.02, overshoot  # measured 0.5 %
+    # ω_n = 25 rad/s, ζ = 0.8 with the motor-lag lead (rotors at 15 ms): measured 0.125 s to 2 %, 0.9 %
+    # overshoot, 90 % at 108 ms (before the retune: 0.436 s and 0.5 %, 90 % at ≈ 190 ms).
+    assert 0.08 < settle_s < 0.19, settle_s
+    assert overshoot < 0.015, overshoot
     # Pitch stays put while rolling: only the speed lag's nonlinearity (f ∝ ω²) moves the roll pair's sum
-    # and so the yaw moment a little, and yaw rate × roll rate couples into pitch (measured 2.7e-5 rad).
-    assert abs(_roll_pitch(core.truth()["q"][0])[1]) < 4e-5
+    # and so the yaw moment a little, and yaw rate × roll rate couples into pitch (measured 4.3e-5 rad).
+    assert abs(_roll_pitch(core.truth()["q"][0])[1]) < 6.5e-5
 
 
 def _fw(n=1, **kw):
@@ -145,11 +147,13 @@ def test_saturation_respected_for_huge_commands():
     Om = np.array([[0, 0, 0], [30.0, 0, -20], [0, 0, 0]])
     for k in range(500):
         w = fw.update(k * 1_000_000, R, Om, np.zeros((3, 3)), np.zeros(3, bool))
-        f = fw.k_F[:, None] * w**2  # the nominal thrust of the speed commands
+        f = fw.k_F[:, None] * fw.speed_target**2  # the nominal thrust of the speed targets
         np.testing.assert_allclose(f, fw.rotor_setpoint_n, rtol=1e-12)
+        # The commands (the targets led through the motor lag) stay within the motor's range too.
         assert np.all(w >= 0.0) and np.all(w <= fw.omega_max[:, None] * (1 + 1e-12))
         assert np.all(f >= 0.0) and np.all(f <= f_max + 1e-12)
         assert np.all(fw.rotor_setpoint_n >= 0.0) and np.all(fw.rotor_setpoint_n <= f_max)
+    np.testing.assert_allclose(w, fw.speed_target, rtol=1e-9)  # held setpoints: the lead has died out
     np.testing.assert_allclose(fw.rotor_setpoint_n[0], f_max)
     np.testing.assert_allclose(fw.rotor_setpoint_n[2], [f_max, 0.0, 2.0, 3.0])
 
@@ -195,6 +199,24 @@ def test_motor_lag_reaches_63_percent_at_tau():
     assert out[-1] == pytest.approx(w_cmd * (1 - np.exp(-0.2 / 0.05)), rel=1e-9)
     # The thrust of the step's mean speed: below the commanded 2 N by the square of the lag.
     assert core.truth()["f"][0, 0] == pytest.approx(2.0 * (1 - np.exp(-0.2 / 0.05)) ** 2, rel=2e-3)
+
+
+def test_motor_lag_compensation_makes_the_rotors_follow_at_tau_c():
+    """The firmware leads its speed commands through its model of the 50 ms motor lag: a 10 % thrust step
+    reaches 63 % of its speed change at τ_c = 15 ms (1 ms grid), 50 ms without the lead."""
+    for comp, want in ((None, 0.050), (0.015, 0.015)):
+        core = _airborne(z=5.0, firmware_gains=FirmwareGains(motor_comp_tau_s=comp))
+        hover = core.firmware.hover_thrust_n[0]
+        w0 = core.truth()["rotor"][0, 0]
+        w1 = w0 * np.sqrt(1.1)
+        out = []
+        for _ in range(120):
+            core.set_attitude_command(0, 1.1 * hover, LEVEL, ZERO3)
+            core.step(1)
+            out.append(core.truth()["rotor"][0, 0])
+        k63 = int(np.argmax((np.array(out) - w0) >= 0.632 * (w1 - w0)))
+        assert abs((k63 + 1) * 1e-3 - want) <= 0.0011, (comp, k63)
+        assert out[-1] == pytest.approx(w1, rel=2e-3 if comp else 0.02)
 
 
 def test_failsafe_levels_descends_lands_and_cuts_motors():

@@ -203,7 +203,8 @@ def closed_loop(s: Scenario, aero: bool, trial: str = "", rtol: float = 1e-6) ->
     kf = np.asarray(s.leader.keyframes, float)
     plan = MinimumSnapPlanner(opts).plan(kf, s.leader.duration_s, t0_ns=0)
     vmax, amax = peak_speed_accel(plan)
-    gains = PositionGains.from_bandwidth(v.mass_kg)  # as the agent does (agent/core.py)
+    gains = PositionGains.from_bandwidth(v.mass_kg, omega_n=s.control.omega_n_rad_s,
+                                         zeta=s.control.zeta)  # as the agent does (agent/core.py)
     if s.control.k_r or s.control.k_v:
         gains = PositionGains(k_r=s.control.k_r or gains.k_r, k_v=s.control.k_v or gains.k_v)
     fw_gains = FirmwareGains.of_world(s.world)
@@ -211,6 +212,7 @@ def closed_loop(s: Scenario, aero: bool, trial: str = "", rtol: float = 1e-6) ->
     core = _airborne_core(v, world, p0, yaw0, fw_gains)
     rp, st = _rotorpy_vehicle(v, world, p0, yaw0, aero, rtol)
     fw_rp = Firmware([v], fw_gains, k_F=world.rotor.k_F)
+    fw_rp.set_rotor_speeds(0, st["rotor_speeds"])  # its motor-lag lead starts from the hovering rotors
     ctl = {"ours": SE3PositionController(v, gains), "rotorpy": SE3PositionController(v, gains)}
     errs: dict[str, list[float]] = {"ours": [], "rotorpy": []}
     n_ticks = int(round(s.leader.duration_s * s.control.rate_hz))

@@ -27,6 +27,8 @@ from formflight.wire.config import UNBOUNDED, ScenarioError, build, convert, one
 
 __all__ = [
     "JITTER_DISTS",
+    "LAB_LINKS",
+    "LINKS_BY_PRESET",
     "DIRECTIONS",
     "PRESETS",
     "VEHICLE_LINKS",
@@ -43,6 +45,21 @@ JITTER_DISTS = ("uniform", "normal", "exponential")
 DIRECTIONS = ("tx", "both")
 VEHICLE_LINKS = ("cmd", "state")
 _STRUCT_KEYS = ("link", "outage", "partition", "neighbours", "vehicle")
+
+# The lab's vehicle links (netem LinkParams keys; world.presets, docs/plant.md), used when world.vehicle_links is
+# true (the "lab" default) and the scenario has no [netem.vehicle]. Here in wire/ because the agent is told its
+# radio too (agent.core.command_path_delay_s).
+# Command: the ZigBee radio at 100 Hz — 5 ms + U[0, 5] ms of XBee latency (netem's "zigbee" preset) plus
+# the 2.8 ms airtime of the Hummingbird's ~20-byte command packet at 57.6 kbps, 2 % loss. Our msgpack
+# command is 129 B (18 ms of airtime at 57.6 kbps, more than the 10 ms period), so the airtime of the real
+# packet is folded into the delay instead of limiting the bandwidth. State: the VICON → ROS → MATLAB hop
+# after world.mocap_latency_ms, 10 ms + U[0, 5] ms, no loss.
+LAB_LINKS: dict[str, dict[str, Any]] = {
+    "cmd": dict(success_prob=0.98, delay_ms=7.8, jitter_ms=5.0, jitter_dist="uniform"),
+    "state": dict(success_prob=1.0, delay_ms=10.0, jitter_ms=5.0, jitter_dist="uniform"),
+}
+# Whether each preset emulates them by default (world.vehicle_links left out).
+LINKS_BY_PRESET = {"ideal": False, "lab": True}
 
 # Each preset names only what it sets; scenario keys given beside `preset` override it.
 PRESETS: dict[str, dict[str, Any]] = {

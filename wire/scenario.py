@@ -23,7 +23,14 @@ import numpy as np
 from formflight.wire.config import ScenarioError, convert, one_of, positive, to_plain
 from formflight.wire.formation import FormationError, Shape, confidence_matrix
 from formflight.wire.formation_change import FormationChange, ShapeSchedule, default_min_separation_m
-from formflight.wire.netem_config import NetemConfig, config_from_mapping
+from formflight.wire.netem_config import (
+    LAB_LINKS,
+    LINKS_BY_PRESET,
+    LinkParams,
+    NetemConfig,
+    config_from_mapping,
+    vehicle_links_from_mapping,
+)
 from formflight.wire.vehicle import VehicleParams
 
 __all__ = [
@@ -346,7 +353,7 @@ class SpreadConfig:
 
 @dataclass(frozen=True)
 class WorldConfig:
-    preset: str = "ideal"  # "ideal": every plant effect off; "lab": the paper's lab (docs/plant.md)
+    preset: str = "lab"  # "lab": the paper's lab (docs/plant.md); "ideal": every plant effect off (debugging)
     mocap_hz: float = 100.0
     mocap_noise_m: float = 2e-4
     mocap_att_noise_rad: float = 1e-3
@@ -477,6 +484,15 @@ class Scenario:
     def netem_config(self) -> NetemConfig:
         """The ``[netem]`` table as the link model's typed configuration (ideal links when absent)."""
         return config_from_mapping(self.netem or {}, self.robot_ids)
+
+    @property
+    def vehicle_links(self) -> dict[str, LinkParams]:
+        """The vehicle links the world emulates (``cmd``, ``state``): ``[netem.vehicle]`` when given, else the
+        lab's radio and state path (``LAB_LINKS``) when ``world.vehicle_links`` is on — by default in "lab"."""
+        if self.netem and "vehicle" in self.netem:
+            return dict(self.netem_config.vehicle)
+        on = self.world.vehicle_links if self.world.vehicle_links is not None else LINKS_BY_PRESET[self.world.preset]
+        return vehicle_links_from_mapping({"vehicle": LAB_LINKS}) if on else {}
 
     @property
     def min_separation_m(self) -> float:

@@ -72,7 +72,7 @@ class WorldCore:
         self.vehicles = tuple(vehicles)
         self.n = n = len(self.vehicles)
         self.ids = tuple(ids) if ids is not None else tuple(range(1, n + 1))
-        w = world if world is not None else WorldConfig()
+        w = world if world is not None else WorldConfig(preset="ideal")
         self.world = w if is_resolved(w) else resolve_world(w)
         self.starts = np.asarray(starts, dtype=float).copy()
         self.plant = Plant(self.vehicles, self.world, self.ids, seed, TIMESTEP_S)

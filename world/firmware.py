@@ -149,7 +149,8 @@ class Firmware:
         self.killed = np.zeros(n, dtype=bool)
         # Internal state.
         self.rotor_setpoint_n = np.zeros((n, 4))  # saturated rotor thrusts the speed commands aim at (N)
-        self.speed_cmd = np.zeros((n, 4))  # rotor speed commands (rad/s)
+        self.speed_target = np.zeros((n, 4))  # speeds of those thrusts, √(f / k_F) (rad/s)
+        self.speed_cmd = np.zeros((n, 4))  # rotor speed commands: the targets led through the motor lag (rad/s)
         self.failsafe_active = np.zeros(n, dtype=bool)
         self.failsafe_landed = np.zeros(n, dtype=bool)
         # Constants of the hot path.
@@ -177,6 +178,7 @@ class Firmware:
         self._lead = ((1.0 - np.exp(-dt_s / tau_c))[:, None] / self._motor_a)
         self._compensate = bool(np.any(tau_c < tau))
         self.omega_model = np.zeros((n, 4))  # the firmware's model of the rotor speeds (rad/s)
+        self._lead_buf = np.zeros((n, 4))
         self._omega_max4 = self.omega_max[:, None]
         self._omega_min4 = self.omega_min[:, None]
         self._dirty = True
@@ -334,26 +336,35 @@ class Firmware:
         if self._any_rotor and _any(rotor):
             u_rot = np.minimum(np.maximum(self.cmd_rotor_n, self._f_min4), self._f_max4)
             u = np.where(rotor[:, None], u_rot, u)
+        stopped = None
         if any_stale:
             off = ~(att | rotor) | self.killed | self.failsafe_landed | (att & (f_cmd < cfg.idle_thrust_n))
             if _any(off):
                 u[off] = 0.0
+                stopped = off
         elif self._any_off_fresh:
             u[self._off_fresh] = 0.0
+            stopped = self._off_fresh
         self.rotor_setpoint_n = u
         # ω_t = √(f / k_F) with the nominal coefficient; a stopped motor (u = 0) is commanded 0.
         target = np.sqrt(u * self._inv_kF4)
-        if self._compensate:
-            # Lead on the speed command: ω_c = ω̂ + g (ω_t − ω̂), g = (1 − e^{−dt/τ_c})/(1 − e^{−dt/τ}), so that
-            # the modelled speed ω̂ (and the real one, as far as the model holds) follows ω_t with τ_c instead
-            # of τ; ω_c within the motor's [ω_min, ω_max], and ω̂ advanced with the command actually sent.
-            om = self.omega_model
-            cmd = target - om
-            cmd *= self._lead
-            cmd += om
-            np.minimum(np.maximum(cmd, self._omega_min4), self._omega_max4, out=cmd)
-            cmd[u <= 0.0] = 0.0
-            om += self._motor_a * (cmd - om)
-            target = cmd
-        self.speed_cmd = target
-        return self.speed_cmd
+        self.speed_target = target
+        if not self._compensate:
+            self.speed_cmd = target
+            return target
+        # Lead on the speed command: ω_c = ω̂ + g (ω_t − ω̂), g = (1 − e^{−dt/τ_c})/(1 − e^{−dt/τ}), so that the
+        # modelled speed ω̂ (and the real one, as far as the model holds) follows ω_t with τ_c instead of τ;
+        # ω_c within the motor's [ω_min, ω_max] (0 for a stopped motor), and ω̂ advanced with the command sent.
+        om = self.omega_model
+        cmd = np.subtract(target, om)
+        cmd *= self._lead
+        cmd += om
+        np.maximum(cmd, self._omega_min4, out=cmd)
+        np.minimum(cmd, self._omega_max4, out=cmd)
+        if stopped is not None:
+            cmd[stopped] = 0.0
+        step = np.subtract(cmd, om, out=self._lead_buf)
+        step *= self._motor_a
+        om += step
+        self.speed_cmd = cmd
+        return cmd

@@ -34,6 +34,12 @@ HULL_HALF_HEIGHT_M = 0.025
 # The hull sits slightly below the CoM, so the CoM rests 4.5 cm above the ground.
 HULL_OFFSET_M = -0.02
 REST_HEIGHT_M = HULL_HALF_HEIGHT_M - HULL_OFFSET_M
+# The hull's axis is tilted 20 µrad off the body's z axis. MuJoCo 4.0.1's plane–cylinder collider finds no
+# contact when the cylinder's axis is the plane normal to machine precision and the body is yawed (measured:
+# about 1 yaw in 100 with roll and pitch below 1e-14 rad), which a noise-free vehicle levelled by its
+# firmware reaches: in the "ideal" failsafe landing it fell through the floor. Below ~2 µrad the compiler
+# drops the tilt (geom_sameframe); 20 µrad removes every miss of 2000 random yaws and moves the rim 3.4 µm.
+_HULL_TILT_QUAT = "1 1e-05 0 0"
 
 
 def rotor_positions(arm_m: float) -> np.ndarray:
@@ -63,7 +69,7 @@ def _vehicle_xml(rid: int, p: VehicleParams, start: np.ndarray) -> str:
       <freejoint name="{name}_free"/>
       <inertial pos="0 0 0" mass="{p.mass_kg:.9g}" diaginertia="{_fmt(p.inertia_kgm2)}"/>
       <geom name="{name}_hull" type="cylinder" size="{p.arm_m:.9g} {HULL_HALF_HEIGHT_M:.9g}"
-            pos="0 0 {HULL_OFFSET_M:.9g}" rgba="0.2 0.3 0.8 0.6"/>
+            pos="0 0 {HULL_OFFSET_M:.9g}" quat="{_HULL_TILT_QUAT}" rgba="0.2 0.3 0.8 0.6"/>
       <site name="{name}_front" pos="{p.arm_m:.9g} 0 0.01" size="0.015" rgba="0.1 0.9 0.1 1"/>
 {sites}
     </body>"""

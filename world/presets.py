@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from formflight.wire.netem_config import LAB_LINKS, LINKS_BY_PRESET
 from formflight.wire.scenario import (
     AeroConfig,
     BatteryConfig,
@@ -72,18 +73,6 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-# The lab's vehicle links (netem LinkParams keys), used when world.vehicle_links is true (the "lab" default)
-# and the scenario has no [netem.vehicle].
-# Command: the ZigBee radio at 100 Hz — 5 ms + U[0, 5] ms of XBee latency (netem's "zigbee" preset) plus
-# the 2.8 ms airtime of the Hummingbird's ~20-byte command packet at 57.6 kbps, 2 % loss. Our msgpack
-# command is 129 B (18 ms of airtime at 57.6 kbps, more than the 10 ms period), so the airtime of the real
-# packet is folded into the delay instead of limiting the bandwidth. State: the VICON → ROS → MATLAB hop
-# after world.mocap_latency_ms, 10 ms + U[0, 5] ms, no loss.
-LAB_LINKS: dict[str, dict[str, Any]] = {
-    "cmd": dict(success_prob=0.98, delay_ms=7.8, jitter_ms=5.0, jitter_dist="uniform"),
-    "state": dict(success_prob=1.0, delay_ms=10.0, jitter_ms=5.0, jitter_dist="uniform"),
-}
-_LINKS_ON = {"ideal": False, "lab": True}
 
 _TABLES = {"rotor": RotorConfig, "aero": AeroConfig, "wind": WindConfig, "interaction": InteractionConfig,
            "imu": ImuConfig, "estimator": EstimatorConfig, "battery": BatteryConfig, "spread": SpreadConfig}
@@ -105,7 +94,7 @@ def resolve_world(w: WorldConfig) -> WorldConfig:
     wind = tables["wind"]
     if wind.gust_time_s is None and wind.gust_std_mps > 0:
         tables["wind"] = dataclasses.replace(wind, gust_time_s=wind.gust_length_m / wind.gust_std_mps)
-    links = w.vehicle_links if w.vehicle_links is not None else _LINKS_ON[w.preset]
+    links = w.vehicle_links if w.vehicle_links is not None else LINKS_BY_PRESET[w.preset]
     return dataclasses.replace(w, vehicle_links=links, **tables)
 
 

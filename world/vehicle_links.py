@@ -8,7 +8,7 @@ state published at tick k carries the newest sample the state link has delivered
 ``measured_ns`` saying when it was taken (a lost sample leaves the previous one in force). Off by
 default: without ``[netem.vehicle]`` nothing here runs — unless ``world.vehicle_links`` is on (the "lab"
 preset's default), which supplies the lab's ZigBee command link and mocap state path
-(``world.presets.LAB_LINKS``, docs/plant.md).
+(``wire.netem_config.LAB_LINKS``, docs/plant.md; ``Scenario.vehicle_links``).
 """
 
 from __future__ import annotations
@@ -21,9 +21,8 @@ import numpy as np
 
 from formflight.netem.link import LinkModel
 from formflight.wire.messages import State
-from formflight.wire.netem_config import NetemConfig, vehicle_links_from_mapping
+from formflight.wire.netem_config import NetemConfig
 from formflight.wire.scenario import Scenario
-from formflight.world.presets import LAB_LINKS, resolve_world
 
 __all__ = ["VehicleLinks", "WORLD_NODE", "MOCAP_NODE"]
 
@@ -43,9 +42,7 @@ class VehicleLinks:
     def from_scenario(cls, s: Scenario, vehicle_ids: Sequence[int]) -> VehicleLinks:
         """The links of ``[netem.vehicle]``; without that table, the lab's radio and state path when
         ``world.vehicle_links`` (the "lab" preset's default) is on."""
-        params = s.netem_config.vehicle
-        if "vehicle" not in (s.netem or {}) and resolve_world(s.world).vehicle_links:
-            params = vehicle_links_from_mapping({"vehicle": LAB_LINKS})
+        params = s.vehicle_links
         out = cls()
         if "cmd" in params:
             cfg = NetemConfig(default=params["cmd"], neighbours={i: (WORLD_NODE,) for i in vehicle_ids})
