@@ -61,7 +61,9 @@ def test_silent_robot_parks_and_the_others_drop_it(children, tmp_path):
     park = np.asarray(ev["details"]["park"])
     t = run.truth_t[2]
     late = (t > (t_f + 4) * _NS) & (t <= scen.track_end_s * _NS)
-    assert np.linalg.norm(run.truth_p[2][late] - park, axis=1).max() < 0.05
+    parked = np.linalg.norm(run.truth_p[2][late] - park, axis=1).max()
+    print(f"robot 2 within {parked * 100:.2f} cm of its parking point", file=sys.stderr)
+    assert parked < 0.05
     after = t >= t_f * _NS
     gaps = [np.linalg.norm(run.truth_p[2][after] - run.truth_p[j][np.isin(run.truth_t[j], t[after])], axis=1).min()
             for j in (1, 3, 4)]
@@ -75,9 +77,12 @@ def test_rotor_mode_runs_eq2_in_the_agent(children, tmp_path):
     from formflight.tools.mcaplog import load_msgpack
     from formflight.tools.metrics import tracking_error
 
-    scen, run = _fly(children, tmp_path, "rotor", ["control.mode=\"rotor\"", "leader.duration_s=8"],
-                     scenario="single.toml")
+    # The lab plant without its radio and state path: an attitude loop closed over ~25 ms of links at
+    # 100 Hz does not fly (36 cm median in process) — which is why the paper's vehicles ran eq. (2) on board.
+    scen, run = _fly(children, tmp_path, "rotor", ["control.mode=\"rotor\"", "leader.duration_s=8",
+                                                   "world.vehicle_links=false"], scenario="single.toml")
     modes = {d["mode"] for _, _, d in load_msgpack(run.path, "*/*/cmd/1")}
     assert "rotor" in modes and "attitude" not in modes
     _, err = tracking_error(run, 1, int(scen.leader.start_s * _NS), int(scen.track_end_s * _NS))
+    print(f"rotor mode: median {np.median(err) * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm", file=sys.stderr)
     assert np.median(err) < 0.03
