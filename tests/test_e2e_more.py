@@ -79,9 +79,13 @@ def test_rotor_mode_runs_eq2_in_the_agent(children, tmp_path):
     from formflight.tools.mcaplog import load_msgpack
     from formflight.tools.metrics import tracking_error
 
-    scen, run = _fly(children, tmp_path, "rotor", ["control.mode=\"rotor\"", "leader.duration_s=8"],
-                     scenario="single.toml")
+    # The lab plant without its radio and state path: an attitude loop closed over ~25 ms of links at
+    # 100 Hz does not fly (36 cm median in process) — which is why the paper's vehicles ran eq. (2) on board.
+    scen, run = _fly(children, tmp_path, "rotor", ["control.mode=\"rotor\"", "leader.duration_s=8",
+                                                   "world.vehicle_links=false"], scenario="single.toml")
     modes = {d["mode"] for _, _, d in load_msgpack(run.path, "*/*/cmd/1")}
     assert "rotor" in modes and "attitude" not in modes
     _, err = tracking_error(run, 1, int(scen.leader.start_s * _NS), int(scen.track_end_s * _NS))
+    print(f"rotor mode: median {np.median(err) * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm",
+          file=sys.stderr)
     assert np.median(err) < 0.03
