@@ -42,7 +42,7 @@ def test_experiment_list_json():
     assert [t["name"] for t in exp["trials"]][:2] == ["T32", "T24"]
     assert exp["trials"][0]["overrides"] == ["leader.duration_s=32.0", "fleet.seed=3"]
     assert [e["study"] for e in _json("experiment", "paper", "--list", "--json")["experiments"]] == \
-        ["speed", "network", "failure"]
+        ["speed", "network", "failure", "lab"]
 
 
 def test_inspect_and_report_json(watched, tmp_path):

@@ -32,8 +32,8 @@ from formflight.wire.formation import Shape
 from formflight.wire.formation_change import ShapeSchedule
 from formflight.wire.scenario import Scenario, parse_scenario
 
-__all__ = ["BREAKDOWN_P95_M", "PAPER_MEDIAN_M", "Trial", "Study", "discover", "median_tracking_error",
-           "trial_row", "motion_samples", "motion_slopes", "formation_error", "fit_decay", "formation_decay",
+__all__ = ["BREAKDOWN_P95_M", "LAB_TARGETS", "PAPER_MEDIAN_M", "Trial", "Study", "discover", "median_tracking_error",
+           "lab_row", "trial_row", "motion_samples", "motion_slopes", "formation_error", "fit_decay", "formation_decay",
            "pair_decay", "binned", "slope", "ground_contacts_while_tracking", "failure_detected_s", "has_schedule",
            "change_windows", "pair_distance_series", "moving_shape_series", "shape_reached_s"]
 
@@ -42,6 +42,13 @@ BREAKDOWN_P95_M = 0.10
 """A trial "breaks down" when any robot's p95 tracking error exceeds this (m), or on a collision or a
 ground contact while tracking."""
 PAPER_MEDIAN_M = 0.027
+# Issue 10's targets under the lab plant, per trial of paper/lab.toml: (statistic of lab_row, low, high) in m.
+LAB_TARGETS: dict[str, tuple[tuple[str, float, float], ...]] = {
+    "baseline": (("leader_median", 0.015, 0.04),),
+    "latency": (("leader_median", 0.0, 0.03),),
+    "mass": (("leader_median", 0.0, 0.01),),
+    "wind": (("worst_median", 0.0, 0.03), ("worst_pair_rms", 0.0, 0.03)),
+}
 """The paper's median 3-D tracking error of the leader on its 16 s trial (m, Fig. 5b)."""
 _END_SAMPLES = 50  # the "final" error is the median of the last 50 samples (0.5 s at 100 Hz)
 
@@ -206,6 +213,19 @@ def trial_row(tr: Trial) -> dict[str, Any]:
             "leader_median": st[lid].get("median", nan), "p95": p95, "max": mx,
             "shape_median": stats(fe).get("median", nan), "collisions": coll, "ground": ground,
             "broken": p95 > BREAKDOWN_P95_M or coll > 0 or bool(ground)}
+
+
+def lab_row(tr: Trial) -> dict[str, Any]:
+    """A trial's line against issue 10's targets: the leader's median and p95 tracking error, the worst
+    robot's median and p95 (m), and the worst pair's shape RMS over the track window (m)."""
+    nan = float("nan")
+    st = {i: stats(tr.tracking_error(i)[1]) for i in tr.ids}
+    rms = [float(np.sqrt(np.mean(tr.pair_error(i, j)[1] ** 2))) for i in tr.ids for j in tr.ids if i < j]
+    lid = tr.scen.leader_id
+    return {"trial": tr.name, "leader_median": st[lid].get("median", nan), "leader_p95": st[lid].get("p95", nan),
+            "worst_median": float(np.max([s.get("median", nan) for s in st.values()])),
+            "worst_p95": float(np.max([s.get("p95", nan) for s in st.values()])),
+            "worst_pair_rms": float(np.max(rms)) if rms else nan}
 
 
 def motion_samples(tr: Trial) -> dict[str, np.ndarray]:

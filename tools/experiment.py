@@ -5,7 +5,7 @@ a set of ``--set`` overrides over it::
 
     [experiment]
     name = "speed"
-    study = "speed"              # speed | network | failure | custom: which figures apply
+    study = "speed"              # speed | network | failure | lab | custom: which figures apply
     base = "../formation.toml"   # relative to this file
     set = ["..."]                # overrides for every trial
 
@@ -13,7 +13,8 @@ a set of ``--set`` overrides over it::
     name = "T16"                 # the trial's run folder: DIR/T16/
     set = ["leader.duration_s=16.0"]
 
-``NAME`` is ``speed``, ``network``, ``failure`` (``deploy/scenarios/paper/<NAME>.toml``) or a path.
+``NAME`` is ``speed``, ``network``, ``failure``, ``lab`` (``deploy/scenarios/paper/<NAME>.toml``), ``paper``
+(all four) or a path.
 Every trial's scenario is loaded (and refused, naming the trial and key) before the first one runs.
 Each trial is a full ``formflight up`` run folder ``DIR/<trial>/``; ``DIR/experiment.json`` lists
 the trials, their overrides and exit statuses, so ``formflight report DIR`` knows the study.
@@ -35,7 +36,8 @@ from formflight.wire.scenario import ScenarioError, load_scenario, scenario_path
 __all__ = ["STUDIES", "Experiment", "ExperimentConfig", "ExperimentError", "Trial",
            "cli", "load_experiment", "main", "resolve_name"]
 
-STUDIES = ("speed", "network", "failure", "custom")
+STUDIES = ("speed", "network", "failure", "lab", "custom")
+PAPER_STUDIES = STUDIES[:4]  # `formflight experiment paper`: the paper's Sect. 5 and the lab's targets
 _NAME_OK = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 
 
@@ -70,7 +72,7 @@ class ExperimentConfig:
 
 def resolve_name(name: str) -> Path:
     """``speed`` → the shipped paper/speed.toml; anything with a suffix or a slash is a path."""
-    if name in STUDIES[:3]:
+    if name in PAPER_STUDIES:
         return scenario_path(f"paper/{name}")
     return Path(name)
 
@@ -180,7 +182,7 @@ def main(cfg: ExperimentConfig) -> int:
 def cli(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formflight experiment",
                                  description="run one of the paper's studies (Sect. 5), one run folder per trial")
-    ap.add_argument("name", help="speed | network | failure | paper (all three), or the path of an experiment TOML")
+    ap.add_argument("name", help="speed | network | failure | lab | paper (all four), or an experiment TOML")
     ap.add_argument("--out", default=None, help="experiment folder (one run folder per trial inside); required "
                     "unless --list")
     ap.add_argument("--trial", dest="only", action="append", default=[], help="run only this trial (repeatable)")
@@ -196,12 +198,12 @@ def cli(argv: Sequence[str] | None = None) -> int:
     if a.out is None and not a.list:
         ap.error("--out is required (unless --list)")
     if a.name == "paper" and a.list:
-        return _list([load_experiment(resolve_name(study)) for study in STUDIES[:3]], a.as_json)
+        return _list([load_experiment(resolve_name(study)) for study in PAPER_STUDIES], a.as_json)
     if a.name == "paper":
         # The whole of Sect. 5 in one command: every study into OUT/<study>, then the report.
         rest = [x for x in (argv if argv is not None else sys.argv[1:]) if x != "paper"]
         rest = _drop_option(_drop_option(rest, "--out"), "--report")
-        for study in STUDIES[:3]:
+        for study in PAPER_STUDIES:
             rc = cli([study, "--out", str(Path(a.out) / study), *rest])
             if rc != 0:
                 return rc

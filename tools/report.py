@@ -50,6 +50,7 @@ import numpy as np
 from formflight.tools import figures
 from formflight.tools.analysis import (
     BREAKDOWN_P95_M,
+    LAB_TARGETS,
     PAPER_MEDIAN_M,
     Study,
     Trial,
@@ -57,6 +58,7 @@ from formflight.tools.analysis import (
     failure_detected_s,
     formation_decay,
     has_schedule,
+    lab_row,
     median_tracking_error,
     motion_samples,
     motion_slopes,
@@ -293,6 +295,31 @@ def _failure_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> N
              "holds" if set(det) >= {i for i in remaining if i != fail.scen.leader_id} else "does not hold")
 
 
+_LAB_WHAT = {"baseline": "the lab as it is", "latency": "40 (+0-5) ms state latency, 10 ms command delay, 10 % loss",
+             "mass": "vehicles 10 % heavier than the model", "wind": "3 m/s wind, 1 m/s Dryden gusts"}
+_LAB_STAT = {"leader_median": "leader median", "worst_median": "worst robot's median",
+             "worst_pair_rms": "worst pair's shape RMS"}
+
+
+def _lab_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> None:
+    """Issue 10's targets under the lab plant (paper/lab.toml): one row per trial, each target met or not."""
+    md(f"## The lab plant against issue 10's targets ({st.name}: {len(st.trials)} trial(s), "
+       f"world.preset = {st.trials[0].scen.world.preset!r})")
+    md()
+    md("| trial | case | leader median / p95 | worst robot median / p95 | worst pair shape RMS |")
+    md("|---|---|---|---|---|")
+    for tr in st.trials:
+        r = lab_row(tr)
+        md(f"| {tr.name} | {_LAB_WHAT.get(tr.name, '—')} | {_fmt_cm(r['leader_median'])} / {_fmt_cm(r['leader_p95'])} "
+           f"| {_fmt_cm(r['worst_median'])} / {_fmt_cm(r['worst_p95'])} | {_fmt_cm(r['worst_pair_rms'])} |")
+        for stat, lo, hi in LAB_TARGETS.get(tr.name, ()):
+            x = r[stat]
+            want = f"{lo * 100:g}-{hi * 100:g} cm" if lo > 0 else f"≤ {hi * 100:g} cm"
+            md.claim(f"Lab, {_LAB_WHAT[tr.name]}: {_LAB_STAT[stat]} (issue 10)", want, _fmt_cm(x),
+                     "met" if lo <= x <= hi else "not met")
+    md()
+
+
 def _single_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> None:
     tr = st.trials[0]
     md(f"## Run {tr.name}")
@@ -375,7 +402,8 @@ def main(cfg: ReportConfig) -> int:
         if not st.trials:
             md(f"## {st.name}: no trial with a run.mcap\n")
             continue
-        section = {"speed": _speed_section, "network": _network_section, "failure": _failure_section}.get(
+        section = {"speed": _speed_section, "network": _network_section, "failure": _failure_section,
+                   "lab": _lab_section}.get(
             st.kind, _single_section)
         section(md, st, cfg.out_dir, rel, cfg.dpi)
         for tr in st.trials:
