@@ -44,7 +44,8 @@ def test_formation_holds_and_survives_a_killed_follower(children, tmp_path):
         rms[(i, j)] = float(np.sqrt(np.mean(e**2)))
         assert len(e) > 100
     print("shape error RMS (cm):", {k: round(v * 100, 2) for k, v in rms.items()}, file=sys.stderr)
-    assert max(rms.values()) < 0.05, rms
+    # 0.83 cm worst pair measured (lab plant); the kill lands at the launcher's wall-clock reaction, so a little more
+    assert max(rms.values()) < 0.015, rms
 
     # The survivors gave robot 4 weight 0 within the failure timeout plus one replan (plus the
     # launcher's reaction: it kills when it sees the clock pass t_kill, and one status period).
@@ -78,7 +79,7 @@ def test_large_initial_shape_error_converges(children, tmp_path):
     early, late = e[t < t_start + _NS // 10], e[t > t_start + 4 * _NS]
     print(f"shape error 1-2: start {early.mean():.3f} m, after 4 s {late.max():.4f} m; yaw {ey[-1]:.4f}",
           file=sys.stderr)
-    assert late.max() < 0.05 and ey[t > t_start + 4 * _NS].max() < 0.05
+    assert late.max() < 0.027 and ey[t > t_start + 4 * _NS].max() < 0.05  # 1.81 cm measured (lab plant)
     # decays, not just ends small: the error at 1 s is below the start
     mid = e[(t > t_start + _NS) & (t < t_start + _NS + _NS // 10)]
     assert mid.mean() < 0.8 * early.mean()

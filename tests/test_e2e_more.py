@@ -41,7 +41,7 @@ def test_virtual_leader_leads_three_followers(children, tmp_path):
         want = leader_plan.evaluate(t[m])[:, :3] + scen.shape_vector(i)[:3]
         err = np.linalg.norm(run.truth_p[i][m] - want, axis=1)
         print(f"robot {i} vs virtual leader + s_1{i}: RMS {np.sqrt(np.mean(err**2)) * 100:.2f} cm", file=sys.stderr)
-        assert np.sqrt(np.mean(err**2)) < 0.05
+        assert np.sqrt(np.mean(err**2)) < 0.0105  # 0.57-0.69 cm measured (lab plant)
 
 
 @pytest.mark.timeout(400)
@@ -88,4 +88,4 @@ def test_rotor_mode_runs_eq2_in_the_agent(children, tmp_path):
     _, err = tracking_error(run, 1, int(scen.leader.start_s * _NS), int(scen.track_end_s * _NS))
     print(f"rotor mode: median {np.median(err) * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm",
           file=sys.stderr)
-    assert np.median(err) < 0.03
+    assert np.median(err) < 0.023  # 1.54 cm measured (p95 3.0 cm): eq. (2) at 100 Hz on 5 ms old mocap

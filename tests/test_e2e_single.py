@@ -57,7 +57,8 @@ def test_single_flies_the_course_in_lockstep(children, tmp_path):
     assert len(t) > 0.9 * scen.leader.duration_s * 100, "truth at 100 Hz over the whole track window"
     median = float(np.median(err))
     print(f"median tracking error {median * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm", file=sys.stderr)
-    assert median < 0.03
+    # measured (lab plant): median 0.28 cm, p95 0.63 cm; the paper 2.7 cm (docs/results.md)
+    assert median < 0.0042 and np.percentile(err, 95) < 0.0095
     m = (run.truth_t[1] >= t0) & (run.truth_t[1] <= t1)
     assert run.truth_p[1][m, 2].min() > 0.3, "the vehicle came near the ground while tracking"
     touch = [e for e in run.events if e.get("kind") == "ground_contact" and t0 <= e["t_ns"] <= t1]

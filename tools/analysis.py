@@ -48,6 +48,7 @@ LAB_TARGETS: dict[str, tuple[tuple[str, float, float], ...]] = {
     "latency": (("leader_median", 0.0, 0.03),),
     "mass": (("leader_median", 0.0, 0.01),),
     "wind": (("worst_median", 0.0, 0.03), ("worst_pair_rms", 0.0, 0.03)),
+    "paper_controller": (("leader_median", 0.015, 0.04),),
 }
 """The paper's median 3-D tracking error of the leader on its 16 s trial (m, Fig. 5b)."""
 _END_SAMPLES = 50  # the "final" error is the median of the last 50 samples (0.5 s at 100 Hz)

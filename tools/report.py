@@ -296,7 +296,8 @@ def _failure_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> N
 
 
 _LAB_WHAT = {"baseline": "the lab as it is", "latency": "40 (+0-5) ms state latency, 10 ms command delay, 10 % loss",
-             "mass": "vehicles 10 % heavier than the model", "wind": "3 m/s wind, 1 m/s Dryden gusts"}
+             "mass": "vehicles 10 % heavier than the model", "wind": "3 m/s wind, 1 m/s Dryden gusts",
+             "paper_controller": "the lab flown by the paper's eq. (2) (no predictor, no observer)"}
 _LAB_STAT = {"leader_median": "leader median", "worst_median": "worst robot's median",
              "worst_pair_rms": "worst pair's shape RMS"}
 
