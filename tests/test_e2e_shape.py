@@ -49,7 +49,8 @@ def _toml_shape(shape: dict) -> str:
 
 SWAP_CHANGE = (f"formation.change=[{{t_s = {_T_CHANGE_S}, transition_s = {_TRANSITION_S}, "
                f"shape = {_toml_shape(_SWAPPED)}}}]")
-SHAPE_REACHED_M = 0.03  # every pair within this of the new shape from transition_s + 1 s on (1.5x the 2.0 cm measured)
+# every pair within this of s(t) from transition_s + 1 s on (1.5x the 0.39 cm measured at rho 0.4; 0.28 cm in the swap)
+SHAPE_REACHED_M = 0.006
 
 
 def _start(children, tmp_path, name, overrides):
