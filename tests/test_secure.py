@@ -101,7 +101,12 @@ def test_session_without_fleet_certificate_cannot_connect(certs, router, tmp_pat
     make_fleet_certs(CertsConfig(out_dir=rogue, agents=2, fleet=FLEET))
     rogue_tls = {**json.loads(json.dumps(_tls_of(rogue, "agent-2"))), "root_ca_certificate": str(certs / "ca.pem")}
     assert not _opens(_bare_client(router, rogue_tls))
-    assert not _opens(zenoh.Config.from_file(str(_client(rogue, "agent-2", router, tmp_path).config_file)))
+    # the fleet's own client config from the rogue CA (it retries for 60 s by design: 3 s are enough here)
+    rogue_cfg = Path(_client(rogue, "agent-2", router, tmp_path).config_file)
+    cfg = json.loads(rogue_cfg.read_text())
+    cfg["connect"]["timeout_ms"] = 3000
+    rogue_cfg.write_text(json.dumps(cfg))
+    assert not _opens(zenoh.Config.from_file(str(rogue_cfg)))
     # The controls: the fleet's own certificate connects (the same bare config, with it) ...
     assert _opens(_bare_client(router, _tls_of(certs, "agent-2")))
     # ... and data flows between two fleet members.
