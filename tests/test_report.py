@@ -8,6 +8,7 @@ trial's run folder alone, and recomputes the leader's median tracking error stra
 
 from __future__ import annotations
 
+import itertools
 import re
 import subprocess
 import sys
@@ -71,6 +72,17 @@ def test_experiment_and_report_on_a_short_real_run(children, tmp_path):
         want = _independent_leader_median(mcap, "formation", 5_000_000_000, 9_000_000_000)
         assert reported_cm == pytest.approx(want * 100, abs=0.006), (row, want)
         assert f"{want * 100:.2f} cm (T4)" in md  # the same number in the claims table
+    # The same runs beside themselves: two more columns, each row's second verdict its first.
+    rep = tmp_path / "report-beside"
+    r = subprocess.run([sys.executable, "-m", "formflight", "report", str(out), "--out", str(rep),
+                        "--beside", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=180)
+    assert r.returncode == 0, r.stderr
+    lines = (rep / "results.md").read_text().splitlines()
+    head = "| claim | paper | ours (lab world) | verdict | lab world"
+    at = lines.index(next(ln for ln in lines if ln.startswith(head)))
+    table = list(itertools.takewhile(lambda ln: ln.startswith("| "), lines[at + 2:]))
+    rows = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in table]
+    assert rows and all(len(c) == 6 and c[2:4] == c[4:6] for c in rows), rows
 
 
 def test_paper_experiment_files_load_every_trial():

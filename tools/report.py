@@ -39,6 +39,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -85,6 +86,7 @@ class ReportConfig:
     markdown: Path | None = None  # results.md path (default out_dir/results.md); image links relative to it
     dpi: int = 110
     command: str = ""  # the command line that made the report, printed in results.md
+    beside: Path | None = None  # other runs (e.g. the ideal world) whose claims go beside these
 
 
 def _fmt_cm(x: float) -> str:
@@ -152,6 +154,14 @@ def _per_trial_table(md: _Md, trials: list[Trial]) -> list[dict[str, Any]]:
     return rows
 
 
+def _why_smaller(tr: Trial) -> str:
+    """Why a leader median below the paper's is no surprise, for the plant the trial flew."""
+    if tr.scen.world.preset == "ideal":
+        return " (smaller: the ideal world — no air, no estimator, identical vehicles)"
+    return (" (smaller: the lab plant flown with latency compensation and a disturbance observer; the paper's "
+            "eq. (2) alone in the same plant: the lab study's paper_controller trial)")
+
+
 def _speed_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> None:
     trials = sorted(st.trials, key=lambda t: -t.scen.leader.duration_s)
     md(f"## Sect. 5.2 — speed study ({st.name}: {len(trials)} trial(s))")
@@ -171,8 +181,7 @@ def _speed_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> Non
     ok = med16 <= 2 * PAPER_MEDIAN_M
     md.claim("Leader's median 3-D tracking error (Fig. 5b)", "2.7 cm (16 s trial)",
              f"{_fmt_cm(med16)} ({t16.name}); {_fmt_cm(med_all)} over the paper's {len(paper)} trials merged",
-             ("holds" if ok else "does not hold")
-             + (" (smaller: no aerodynamics, ideal model)" if med16 < PAPER_MEDIAN_M else ""))
+             ("holds" if ok else "does not hold") + (_why_smaller(t16) if med16 < PAPER_MEDIAN_M else ""))
     # Followers similar to the leader.
     fol = {i: median_tracking_error([t16], i) for i in t16.ids if i != lid}
     if fol:
@@ -316,7 +325,8 @@ def _lab_section(md: _Md, st: Study, fig_dir: Path, rel: str, dpi: int) -> None:
         for stat, lo, hi in LAB_TARGETS.get(tr.name, ()):
             x = r[stat]
             want = f"{lo * 100:g}-{hi * 100:g} cm" if lo > 0 else f"≤ {hi * 100:g} cm"
-            md.claim(f"Lab, {_LAB_WHAT[tr.name]}: {_LAB_STAT[stat]} (issue 10)", want, _fmt_cm(x),
+            md.claim(f"{tr.scen.world.preset.capitalize()} plant, {_LAB_WHAT[tr.name]}: {_LAB_STAT[stat]} "
+                     "(issue 10)", want, _fmt_cm(x),
                      "met" if lo <= x <= hi else "not met")
     md()
 
@@ -382,14 +392,8 @@ def _change_section(md: _Md, tr: Trial, fig_dir: Path, rel: str, dpi: int) -> No
              "holds" if ok else "does not hold")
 
 
-def main(cfg: ReportConfig) -> int:
-    """Draw the figures into ``cfg.out_dir`` and write results.md; returns 0 on success."""
-    studies = discover(cfg.source)
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    md_path = cfg.markdown or cfg.out_dir / "results.md"
-    md_path.parent.mkdir(parents=True, exist_ok=True)
-    rel = os.path.relpath(cfg.out_dir, md_path.parent)
-    rel = "" if rel == "." else rel.rstrip("/") + "/"
+def _body(studies: list[Study], fig_dir: Path, rel: str, dpi: int) -> _Md:
+    """Every study's section (figures into ``fig_dir``) and the claims they make."""
     md = _Md()
     for st in studies:
         short = [t for t in st.trials if not t.complete]
@@ -404,24 +408,63 @@ def main(cfg: ReportConfig) -> int:
             md(f"## {st.name}: no trial with a run.mcap\n")
             continue
         section = {"speed": _speed_section, "network": _network_section, "failure": _failure_section,
-                   "lab": _lab_section}.get(
-            st.kind, _single_section)
-        section(md, st, cfg.out_dir, rel, cfg.dpi)
+                   "lab": _lab_section}.get(st.kind, _single_section)
+        section(md, st, fig_dir, rel, dpi)
         for tr in st.trials:
             if has_schedule(tr):
-                _change_section(md, tr, cfg.out_dir, rel, cfg.dpi)
+                _change_section(md, tr, fig_dir, rel, dpi)
+    return md
+
+
+def _preset(studies: list[Study]) -> str:
+    presets = sorted({t.scen.world.preset for st in studies for t in st.trials})
+    return "/".join(presets) or "?"
+
+
+def _claims_table(md: _Md, beside: _Md | None, beside_name: str, ours_name: str) -> list[str]:
+    """The claims table; with ``beside``, its verdicts as two more columns, matched by claim position
+    (the same experiments give the same claims in the same order) or, failing that, by text."""
+    if beside is None:
+        return ["| claim | paper | ours | verdict |", "|---|---|---|---|"] + [
+            f"| {c} | {p} | {o} | {v} |" for c, p, o, v in md.claims]
+    rows = [f"| claim | paper | ours ({ours_name}) | verdict | {beside_name} | verdict |", "|---|---|---|---|---|---|"]
+    by_text = {c: (o, v) for c, _, o, v in beside.claims}
+    same_order = [c for c, *_ in md.claims] == [c for c, *_ in beside.claims] or len(md.claims) == len(beside.claims)
+    for k, (c, p, o, v) in enumerate(md.claims):
+        o2, v2 = (beside.claims[k][2], beside.claims[k][3]) if same_order else by_text.get(c, ("—", "—"))
+        rows.append(f"| {c} | {p} | {o} | {v} | {o2} | {v2} |")
+    return rows
+
+
+def main(cfg: ReportConfig) -> int:
+    """Draw the figures into ``cfg.out_dir`` and write results.md; returns 0 on success."""
+    studies = discover(cfg.source)
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    md_path = cfg.markdown or cfg.out_dir / "results.md"
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(cfg.out_dir, md_path.parent)
+    rel = "" if rel == "." else rel.rstrip("/") + "/"
+    md = _body(studies, cfg.out_dir, rel, cfg.dpi)
+    beside, beside_name = None, ""
+    if cfg.beside is not None:
+        other = discover(cfg.beside)
+        with tempfile.TemporaryDirectory() as tmp:  # only its claims: its figures are its own report's
+            beside = _body(other, Path(tmp), "", 40)
+        beside_name = f"{_preset(other)} world (`{cfg.beside}`)"
     head = ["# formflight: the paper's Sect. 5, reproduced", "",
             f"Runs: {_run_dates(studies)} on {_machine()}.",
             f"Report drawn {time.strftime('%Y-%m-%d %H:%M')} from the runs' MCAP files"
             + (f" by `{cfg.command}`" if cfg.command else "") + f"; source `{cfg.source}`.",
             "The whole reproduction (every trial, then this page and its figures) is one command: "
-            "`formflight experiment paper --out runs/paper --report docs/figures` (about 15 minutes on 2 cores).", "",
+            "`formflight experiment paper --out runs/paper --report docs/figures` (18 minutes on 2 cores, shared);"
+            " the ideal world beside it: the same with `--set world.preset=\\\"ideal\\\"` into runs/paper-ideal (10 "
+            "minutes), then `formflight report runs/paper --beside runs/paper-ideal`.", "",
             "Tracking error: ‖p − p_d‖ in ℝ³ against the robot's own plan in force, over the track window. "
             "Shape error: ‖(p_j − p_i) − s_ij‖ from truth. τ: fit of A·exp(−t/τ) + C from the track start. "
             f"A trial breaks down when a robot's p95 tracking error exceeds {BREAKDOWN_P95_M * 100:g} cm, or on a "
             "collision or ground contact while tracking.", "",
-            "## Claims", "", "| claim | paper | ours | verdict |", "|---|---|---|---|"]
-    head += [f"| {c} | {p} | {o} | {v} |" for c, p, o, v in md.claims]
+            "## Claims", ""]
+    head += _claims_table(md, beside, beside_name, f"{_preset(studies)} world")
     md_path.write_text("\n".join(head + [""] + md.lines) + "\n")
     print(f"report: {md_path} and {len(list(cfg.out_dir.glob('*.png')))} figure(s) in {cfg.out_dir}",
           file=sys.stderr)
@@ -435,12 +478,15 @@ def cli(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="figure folder (default: SOURCE/report)")
     ap.add_argument("--markdown", default=None, help="where results.md goes (default: OUT/results.md)")
     ap.add_argument("--dpi", type=int, default=110)
+    ap.add_argument("--beside", default=None, help="other runs of the same experiments (e.g. flown with "
+                    "world.preset=\"ideal\"): their claims as two more columns of the claims table")
     a = ap.parse_args(argv)
     src = Path(a.source)
     out = Path(a.out) if a.out else src / "report"
     command = "formflight report " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        return main(ReportConfig(src, out, Path(a.markdown) if a.markdown else None, a.dpi, command))
+        return main(ReportConfig(src, out, Path(a.markdown) if a.markdown else None, a.dpi, command,
+                                 Path(a.beside) if a.beside else None))
     except FileNotFoundError as e:
         print(f"formflight report: {e}", file=sys.stderr)
         return 2
