@@ -93,12 +93,17 @@ class _Agent:
         self.lockstep = s.fleet.clock == "lockstep"
         listen = s.formation.listen if s.formation is not None else "auto"
         self.via_netem = (listen == "netem") or (listen == "auto" and s.netem is not None)
-        subs = [self.keys.clock, self.keys.state(self.id)]
-        if not self.core.is_leader:
-            if self.via_netem:
-                subs += [self.keys.rx_plan(self.id, "*"), self.keys.ack("netem")]
-            else:  # a neighbour's done marker (its command, or a virtual leader's ack) follows its plan
-                subs += [self.keys.plan("*"), self.keys.cmd("*"), self.keys.ack("agent/*")]
+        # Traffic that follows the graph (issue 11): exactly the keys of the robots this one hears at some
+        # time of the formation's schedule, and nothing whose rate grows with the fleet.
+        self.hears = s.listening()[self.id]
+        has_vehicle = {r.id: r.has_vehicle for r in s.robot}
+        subs = [self.keys.clock] + ([self.keys.state(self.id)] if self.core.has_vehicle else [])
+        if self.via_netem:
+            subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
+                                                                            else [])
+        else:  # a neighbour's done marker (its command, or a virtual leader's ack) follows its plan
+            for j in self.hears:
+                subs += [self.keys.plan(j), self.keys.cmd(j) if has_vehicle[j] else self.keys.ack(f"agent/{j}")]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in subs]
         self.pub_plan = session.declare_publisher(self.keys.plan(self.id), congestion_control=_BLOCK)
         self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id), congestion_control=_BLOCK)
@@ -106,11 +111,10 @@ class _Agent:
         self.pub_status = session.declare_publisher(self.keys.status(self.id), congestion_control=_BLOCK)
         self.liveliness = Liveliness()
         self.watch = watch_alive(session, s.fleet.name, self.liveliness.on_change)
-        neighbours = [] if self.core.is_leader else sorted(self.core.nominal_row)
         # Inputs of tick t are complete when netem's ack for t is in (via netem), or every live
         # neighbour's done marker for the tick before (listening directly).
-        self.inputs = TickBarrier(["netem"] if self.via_netem else [agent_name(j) for j in neighbours],
-                                  self.liveliness)
+        members = (["netem"] if self.hears else []) if self.via_netem else [agent_name(j) for j in self.hears]
+        self.inputs = TickBarrier(members, self.liveliness)
         self.inputs_lag_ns = 0 if self.via_netem else self.core.tick_ns
         self.now_ns = 0
         self.session_id = session_id(s, self.id)

@@ -8,7 +8,9 @@ Lockstep (``fleet.clock = "lockstep"``; deterministic — the same seed delivers
 the same ticks). On ``clock`` t_k (period 1/control.rate_hz):
 
 1. wait until the done marker for t_{k-1} (``cmd/<i>`` stamped t_{k-1}, or ``ack/agent/<i>`` for a
-   virtual leader) is in from every live agent. Zenoh keeps order per publisher session along one
+   virtual leader) is in from every live agent whose plans somebody takes (``Scenario.listening``: netem
+   subscribes to those robots' plans and markers only, and forwards along the graph's edges). Zenoh
+   keeps order per publisher session along one
    path and every agent publishes its plan before its done marker, so netem then holds every plan
    sent up to t_{k-1}. A dead agent (liveliness ``alive/agent/<i>`` gone) is not waited for; after
    ``fleet.lockstep_timeout_s`` of wall time netem goes on and emits ``netem_barrier_timeout``;
@@ -197,9 +199,13 @@ class _Netem:
         self.events = EventSink(session, self.keys, "netem", log)
         self.rejects = Rejects(self.events, log)
         self.inbox = Inbox()
-        subs = [self.keys.clock, self.keys.plan("*"), self.keys.netem_config]
-        if self.lockstep:
-            subs += [self.keys.cmd("*"), self.keys.ack("agent/*")]
+        # Traffic that follows the graph (issue 11): netem takes the plans (and, in lockstep, the done
+        # markers) of the robots somebody hears, and forwards them along the edges of the graph only.
+        listening = s.listening()
+        self.senders = sorted({j for js in listening.values() for j in js})
+        subs = [self.keys.clock, self.keys.netem_config] + [self.keys.plan(j) for j in self.senders]
+        if self.lockstep:  # a virtual leader's done marker is its ack (nobody else publishes one)
+            subs += [k for j in self.senders for k in (self.keys.cmd(j), self.keys.ack(f"agent/{j}"))]
         # The callback runs on Zenoh's network thread (indirect=False): with the default, every
         # subscriber has its own Python thread, and the inbox would see plan/<i> and cmd/<i> out of
         # the order they came in on the link — breaking the barrier of step 1.
@@ -207,13 +213,14 @@ class _Netem:
         self.subs = [session.declare_subscriber(k, handler) for k in subs]
         # BLOCK, not the default DROP: a delivery must never vanish in a full send queue.
         block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
-        self.pub_rx = {(j, i): session.declare_publisher(self.keys.rx_plan(j, i), **block)
-                       for i in self.ids for j in self.ids if i != j}
+        self._block = block
+        self.pub_rx = {(i, j): session.declare_publisher(self.keys.rx_plan(i, j), **block)
+                       for i, js in listening.items() for j in js}
         self.pub_ack = session.declare_publisher(self.keys.ack("netem"), **block)
         self.liveliness = Liveliness()
         self.watch = watch_alive(session, s.fleet.name, self._on_alive)
-        # Step 1's barrier: every live agent's done marker for the previous tick.
-        self.barrier = TickBarrier([agent_name(i) for i in self.ids], self.liveliness)
+        # Step 1's barrier: the done marker for the previous tick of every live robot whose plans it forwards.
+        self.barrier = TickBarrier([agent_name(i) for i in self.senders], self.liveliness)
         self.robot_of = {agent_name(i): i for i in self.ids}
         self.gate: PlanGate[tuple[Plan, bytes]] = PlanGate(self.lockstep)  # (plan, payload)
         self.tolerance_ns = int(s.guard.stamp_tolerance_ms * 1e6)
@@ -341,7 +348,11 @@ class _Netem:
     def _publish_due(self, t_ns: int) -> int:
         out = self.model.pop_due(t_ns)
         for d in out:
-            self.pub_rx[(d.dst, d.src)].put(d.payload)
+            pub = self.pub_rx.get((d.dst, d.src))
+            if pub is None:  # an edge a run-time netem/config added (nobody listening declared it)
+                pub = self.pub_rx[(d.dst, d.src)] = self.session.declare_publisher(
+                    self.keys.rx_plan(d.dst, d.src), **self._block)
+            pub.put(d.payload)
         return len(out)
 
     def _fleet_now(self) -> int:

@@ -113,6 +113,11 @@ def _netem_events(mcap: Path, kind: str) -> list[dict]:
     return [d for _, _, d in load_msgpack(mcap, "**/event/netem") if d.get("kind") == kind]
 
 
+# Without [netem].neighbours netem forwards along the formation's graph (the leader hears nobody); these
+# tests of netem's mechanics play four agents that all listen to each other.
+ALL_TO_ALL = 'netem.neighbours={ "1" = [2, 3, 4], "2" = [1, 3, 4], "3" = [1, 2, 4], "4" = [1, 2, 3] }'
+
+
 # ------------------------------------------------------------------------ netem alone, no world
 @pytest.mark.timeout(60)
 def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path):
@@ -132,7 +137,7 @@ def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path)
                + [keys.cmd(i) for i in (1, 2, 3, 4)]}
         proc = children.start(["-m", "formflight.netem.process", "--scenario", str(FORMATION), "--connect", ep,
                                "--set", f'fleet.name="{fleet}"', "--set", "netem.success_prob=1.0",
-                               "--set", "fleet.lockstep_timeout_s=20"], log=tmp_path / "netem.log")
+                               "--set", "fleet.lockstep_timeout_s=20", "--set", ALL_TO_ALL], log=tmp_path / "netem.log")
         wait_alive(s, fleet, ["netem"], 30)
 
         def clock(k: int) -> None:
@@ -291,10 +296,11 @@ def test_two_runs_with_the_same_seed_deliver_the_same_plans_at_the_same_ticks(ch
     for (_, proc), name in zip(runs, ("a", "b"), strict=True):
         _wait_run(proc, tmp_path, name)
     seq_a, seq_b = (_rx_sequence(out / "run.mcap") for out, _ in runs)
-    sent = sum(_link_counts(runs[0][0] / "run.mcap", 7 * 10**9)[0].values())
-    print(f"rx messages: {len(seq_a)} of {3 * sent} copies sent", file=sys.stderr)
+    dests = load_scenario(FORMATION, sets).plan_destinations()  # the graph's edges: nobody sends to the leader
+    sent = sum(n * len(dests[i]) for i, n in _link_counts(runs[0][0] / "run.mcap", 7 * 10**9)[0].items())
+    print(f"rx messages: {len(seq_a)} of {sent} copies sent", file=sys.stderr)
     assert len(seq_a) > 300, "a run of 7 s carries hundreds of plans"
-    assert 0.5 * 3 * sent < len(seq_a) < 0.7 * 3 * sent, "rho = 0.6: some plans dropped, most delivered"
+    assert 0.5 * sent < len(seq_a) < 0.7 * sent, "rho = 0.6: some plans dropped, most delivered"
     assert seq_a == seq_b
     end_a, end_b = (_netem_events(out / "run.mcap", "netem_end") for out, _ in runs)
     assert len(end_a) == 1 and end_a[0]["details"]["links"] == end_b[0]["details"]["links"]
@@ -311,10 +317,12 @@ def test_formation_at_rho_04_delivers_04_per_link_and_keeps_its_shape(children, 
     end = _netem_events(mcap, "netem_end")[0]["details"]
     links = {(d["src"], d["dst"]): d for d in end["links"]}
     ids = scen.robot_ids
+    dests = scen.plan_destinations()
+    # netem forwards along the graph's edges only (the leader hears nobody: no copy goes to it)
+    assert {e for e, k in got.items() if k} == {(i, j) for i in ids for j in dests[i]}
+    assert set(links) == {(i, j) for i in ids for j in dests[i]}
     for i in ids:
-        for j in ids:
-            if i == j:
-                continue
+        for j in dests[i]:
             n, k = sent[i], got[(i, j)]
             half = Z_999 * math.sqrt(n * 0.4 * 0.6)
             assert n > 50, (i, n)
@@ -388,7 +396,7 @@ def test_realtime_forwards_on_arrival_and_a_timer_delivers_delayed_plans(childre
         sub = s.declare_subscriber(keys.prefix + "/rx/**", on_rx)
         proc = children.start(["-m", "formflight.netem.process", "--scenario", str(FORMATION), "--connect", ep,
                                "--set", f'fleet.name="{fleet}"', "--set", 'fleet.clock="realtime"',
-                               "--set", "netem.delay_ms=300"], log=tmp_path / "netem.log")
+                               "--set", "netem.delay_ms=300", "--set", ALL_TO_ALL], log=tmp_path / "netem.log")
         wait_alive(s, fleet, ["netem"], 30)
         s.put(keys.clock, Clock(t_ns=0, tick=0, epoch_ns=time.time_ns()).to_bytes())
         time.sleep(0.2)  # the clock only sets netem's epoch; give it time to arrive before the plan

@@ -517,8 +517,31 @@ class Scenario:
 
     @property
     def netem_config(self) -> NetemConfig:
-        """The ``[netem]`` table as the link model's typed configuration (ideal links when absent)."""
-        return config_from_mapping(self.netem or {}, self.robot_ids)
+        """The ``[netem]`` table as the link model's typed configuration (ideal links when absent).
+
+        Without ``[netem].neighbours`` netem forwards along the formation's graph: robot j's plans go to
+        the robots that hear j at some time of the schedule (:meth:`listening`) — all-to-all stays
+        ``None``, as before."""
+        cfg = config_from_mapping(self.netem or {}, self.robot_ids)
+        if cfg.neighbours is None and "neighbours" not in (self.netem or {}):
+            dests = self.plan_destinations()
+            if any(len(v) < len(self.robot) - 1 for v in dests.values()):
+                cfg = dataclasses.replace(cfg, neighbours=dests)
+        return cfg
+
+    def listening(self) -> dict[int, tuple[int, ...]]:
+        """``{i: robots whose plans i takes}``: every robot i has a weight on at some time of the formation's
+        schedule (``ShapeSchedule.hears``); a leader takes none. What a robot subscribes to (plans, done
+        markers) and what its lockstep inputs wait for: traffic that follows the graph (issue 11)."""
+        return _listening(self)
+
+    def plan_destinations(self) -> dict[int, tuple[int, ...]]:
+        """``{j: robots that take j's plans}`` (the transpose of :meth:`listening`): netem's edges."""
+        out: dict[int, list[int]] = {j: [] for j in self.robot_ids}
+        for i, js in self.listening().items():
+            for j in js:
+                out[j].append(i)
+        return {j: tuple(sorted(v)) for j, v in out.items()}
 
     @property
     def vehicle_links(self) -> dict[str, LinkParams]:
@@ -821,3 +844,10 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
         raise ScenarioError(f"scenario {str(p)!r}: not valid TOML: {e}") from None
     apply_overrides(data, overrides)
     return parse_scenario(data, source=str(p))
+
+
+def _listening(s: Scenario) -> dict[int, tuple[int, ...]]:
+    if s.formation is None:
+        return {r.id: () for r in s.robot}
+    sched = s.shape_schedule()
+    return {r.id: (() if r.role != "follower" else tuple(sorted(sched.hears(r.id)))) for r in s.robot}

@@ -80,8 +80,9 @@ class _World:
         self.rejects = Rejects(self.events, log)
         self.inbox = Inbox()
         self.lockstep = s.fleet.clock == "lockstep"
-        self.subs = [session.declare_subscriber(self.keys.cmd("*"), self.inbox.handler),
-                     session.declare_subscriber(self.keys.ack("agent/*"), self.inbox.handler)]
+        # Its vehicles' commands and its virtual leaders' acks, by name (not cmd/*: issue 11).
+        answers = [self.keys.cmd(r.id) if r.has_vehicle else self.keys.ack(f"agent/{r.id}") for r in s.robot]
+        self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in answers]
         self.pub_clock = session.declare_publisher(self.keys.clock, congestion_control=_BLOCK)
         self.pub_state = {i: session.declare_publisher(self.keys.state(i), congestion_control=_BLOCK) for i in self.ids}
         self.pub_truth = {i: session.declare_publisher(self.keys.truth(i), congestion_control=_BLOCK) for i in self.ids}
