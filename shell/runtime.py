@@ -348,4 +348,23 @@ def run_shell(name: str, log_level: str, endpoints: Any, make: Callable[[Any, lo
         shell = make(session, log)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: shell.stop.set())
-        return shell.run()
+        return _profiled(name, shell.run)
+
+
+def _profiled(name: str, run: Callable[[], int]) -> int:
+    """``run()``; with ``FORMFLIGHT_PROFILE=DIR`` under cProfile on the main thread's CPU clock
+    (``time.thread_time``: waiting costs nothing), the stats written to ``DIR/<name>.prof``
+    (docs/performance.md reads them with ``python -m pstats``)."""
+    import os
+
+    out = os.environ.get("FORMFLIGHT_PROFILE")
+    if not out:
+        return run()
+    import cProfile
+
+    prof = cProfile.Profile(time.thread_time)
+    try:
+        return prof.runcall(run)
+    finally:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(out) / f"{name}.prof"))

@@ -271,3 +271,58 @@ def test_session_ids_travel_and_default_to_0():
     assert Command.from_bytes(legacy, expect_id=3).session == 0
     with pytest.raises(WireError, match="Command.session from sender 3: must be >= 0"):
         Command.from_bytes(msgpack.packb({"id": 3, "seq": 5, "t_ns": 10, "mode": "off", "session": -1}), 3)
+
+
+# ------------------------------------------------------------------ the typed fast path (issue 11)
+_GOOD = {
+    State: {"id": 3, "t_ns": 10, "p": [1.0, 2.0, 3.0], "v": [0.0, 0.1, 0.2], "q": [1.0, 0.0, 0.0, 0.0],
+            "w": [0.0, 0.0, 0.3], "measured_ns": 5},
+    Command: {"id": 3, "seq": 4, "t_ns": 10, "mode": "attitude", "session": 77, "thrust": 4.9,
+              "q_d": [1.0, 0.0, 0.0, 0.0], "w_d": [0.0, 0.0, 0.0], "f": [1.0, 1.0, 1.0, 1.0]},
+    Plan: {"id": 3, "seq": 4, "t_ns": 10, "role": "follower", "t0_ns": 10, "durations": [1.5],
+           "coeffs": [[[0.5] * 12] * 4], "session": 9},
+}
+_ODD = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),
+                 st.text(max_size=4), st.sampled_from(["attitude", "rotor", "off", "leader", "follower"]),
+                 st.lists(st.one_of(st.floats(-2.0, 2.0), st.integers(-2, 2), st.booleans()), max_size=5),
+                 st.just([[[0.1] * 3] * 4, [[0.2] * 3] * 4]), st.just([[[0.1] * 3] * 4, [[0.2] * 2] * 4]),
+                 st.just([0.5, -1.0]), st.just([0.6, 0.8, 0.0, 0.0]), st.just([2.0, 0.0, 0.0, 0.0]))
+
+
+def _fields(m) -> dict:
+    out = {}
+    for k, v in vars(m).items():
+        out[k] = np.asarray(v).tolist() if isinstance(v, np.ndarray) else v
+    return out
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cls=st.sampled_from([State, Command, Plan]), changes=st.dictionaries(
+    st.sampled_from(["id", "t_ns", "seq", "mode", "session", "thrust", "q_d", "w_d", "f", "p", "v", "q", "w",
+                     "measured_ns", "role", "t0_ns", "durations", "coeffs", "extra"]),
+    st.one_of(_ODD, st.just("DELETE")), max_size=3), expect=st.sampled_from([None, 3, 4]))
+def test_fast_decoding_gives_the_readers_verdict_and_message(cls, changes, expect):
+    """The msgspec path takes a payload only if the field-by-field reader takes it, with the same values;
+    everything else gets the reader's error (so the messages naming field and sender are unchanged)."""
+    import formflight.wire.messages as wm
+
+    monkeypatch = pytest.MonkeyPatch()
+    d = dict(_GOOD[cls])
+    for k, v in changes.items():
+        if v == "DELETE":
+            d.pop(k, None)
+        else:
+            d[k] = v
+    data = msgpack.packb(d, use_bin_type=True)
+
+    def outcome():
+        try:
+            return "ok", _fields(cls.from_bytes(data, expect_id=expect))
+        except WireError as e:
+            return "error", str(e)
+
+    fast = outcome()
+    with monkeypatch.context() as mp:
+        mp.setattr(wm, "_fast", lambda kind, data: None)
+        slow = outcome()
+    assert fast == slow

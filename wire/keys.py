@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 __all__ = ["Keys", "ParsedKey", "parse_key", "ROOT"]
@@ -83,8 +84,10 @@ def _int_id(text: str, key: str) -> int:
     return int(text)
 
 
+@functools.lru_cache(maxsize=1024)
 def parse_key(key: str) -> ParsedKey:
-    """Split a fleet key; raises ValueError naming the key when it is not one of ours."""
+    """Split a fleet key; raises ValueError naming the key when it is not one of ours. (Cached: a
+    process sees a few dozen keys, each thousands of times; a ParsedKey is immutable.)"""
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != ROOT:
         raise ValueError(f"key {key!r} is not under {ROOT}/<fleet>/")

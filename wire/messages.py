@@ -9,10 +9,12 @@ a bad message without it ever reaching a core.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import msgpack
+import msgspec
 import numpy as np
 
 from formflight.wire.poly import PiecewisePolynomial
@@ -186,6 +188,80 @@ def _frozen_array(a, shape: tuple[int, ...] | None = None) -> np.ndarray:
     return out
 
 
+# ------------------------------------------------------------------ typed fast path (issue 11)
+# The hot messages (state, cmd, plan) are first decoded by msgspec into typed structs (a few µs, 3-5×
+# faster than msgpack → dict → the field-by-field reader) and checked for what the reader checks
+# (ranges, finite values, unit quaternions, the sender). Anything the fast path does not take — a wrong
+# type, a missing field, NaN, a non-unit quaternion, an integer beyond 64 bits — is decoded again by the
+# reader below, which takes what it takes and raises the error that names the message, field and
+# sender: the fast path changes the cost, never the verdict or the message.
+_UNSET = msgspec.UNSET
+_V3 = tuple[float, float, float]
+_V4 = tuple[float, float, float, float]
+
+
+class _StateWire(msgspec.Struct):
+    id: int
+    t_ns: int
+    p: _V3
+    v: _V3
+    q: _V4
+    w: _V3
+    measured_ns: int | msgspec.UnsetType = _UNSET
+
+
+class _CommandWire(msgspec.Struct):
+    id: int
+    seq: int
+    t_ns: int
+    mode: str
+    session: int | msgspec.UnsetType = _UNSET
+    thrust: float | msgspec.UnsetType = _UNSET
+    q_d: _V4 | msgspec.UnsetType = _UNSET
+    w_d: _V3 | msgspec.UnsetType = _UNSET
+    f: _V4 | msgspec.UnsetType = _UNSET
+
+
+class _PlanWire(msgspec.Struct):
+    id: int
+    seq: int
+    t_ns: int
+    role: str
+    t0_ns: int
+    durations: list[float]
+    coeffs: list[list[list[float]]]
+    session: int | msgspec.UnsetType = _UNSET
+
+
+_FAST_DECODERS = {name: msgspec.msgpack.Decoder(t) for name, t in
+                  (("state", _StateWire), ("cmd", _CommandWire), ("plan", _PlanWire))}
+
+
+def _fast(kind: str, data: bytes) -> Any:
+    """The typed struct of ``data``, or None when the reader must look at it."""
+    try:
+        return _FAST_DECODERS[kind].decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+
+
+def _finite(*vs: tuple[float, ...]) -> bool:
+    return all(math.isfinite(x) for v in vs for x in v)
+
+
+def _unit(q: tuple[float, ...]) -> tuple[float, ...] | None:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return None if abs(n - 1.0) > _QUAT_NORM_TOL else (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _id_ok(i: int, expect_id: int | None) -> bool:
+    return i >= 1 and (expect_id is None or i == expect_id)
+
+
+def _session_ok(m: Any) -> bool:
+    return m.session is _UNSET or 0 <= m.session < _U64
+
+
 @dataclass(frozen=True)
 class Clock:
     """``clock`` (and ``ack/<name>``): the fleet clock.
@@ -254,6 +330,11 @@ class State:
 
     @classmethod
     def from_bytes(cls, data: bytes, expect_id: int | None = None) -> State:
+        m = _fast("state", data) if cls is State else None
+        if m is not None and _id_ok(m.id, expect_id) and m.t_ns >= 0 and _finite(m.p, m.v, m.q, m.w) and (
+                m.measured_ns is _UNSET or m.measured_ns >= 0) and (q := _unit(m.q)) is not None:
+            return cls(id=m.id, t_ns=m.t_ns, p=m.p, v=m.v, q=q, w=m.w,
+                       measured_ns=None if m.measured_ns is _UNSET else m.measured_ns)
         _, vals = cls._read("State", data, expect_id)
         return cls(**vals)
 
@@ -342,7 +423,30 @@ class Command:
         return _pack(d)
 
     @classmethod
+    def _from_fast(cls, data: bytes, expect_id: int | None) -> Command | None:
+        m = _fast("cmd", data)
+        if m is None or not (_id_ok(m.id, expect_id) and m.seq >= 0 and m.t_ns >= 0 and _session_ok(m)):
+            return None
+        vals: dict[str, Any] = {"id": m.id, "seq": m.seq, "t_ns": m.t_ns, "mode": m.mode,
+                                "session": 0 if m.session is _UNSET else m.session}
+        if m.mode == "attitude":
+            if m.thrust is _UNSET or m.q_d is _UNSET or m.w_d is _UNSET or not (
+                    _finite((m.thrust,), m.q_d, m.w_d) and m.thrust >= 0) or (q := _unit(m.q_d)) is None:
+                return None
+            vals.update(thrust=float(m.thrust), q_d=q, w_d=m.w_d)
+        elif m.mode == "rotor":
+            if m.f is _UNSET or not _finite(m.f) or min(m.f) < 0:
+                return None
+            vals.update(f=m.f)
+        elif m.mode != "off":
+            return None
+        return cls(**vals)
+
+    @classmethod
     def from_bytes(cls, data: bytes, expect_id: int | None = None) -> Command:
+        fast = cls._from_fast(data, expect_id)
+        if fast is not None:
+            return fast
         r = _Reader("Command", _unpack("Command", data))
         vals: dict[str, Any] = {"id": r.int("id", 1), "seq": r.int("seq", 0), "t_ns": r.int("t_ns", 0),
                                 "mode": r.str("mode", COMMAND_MODES), "session": r.session()}
@@ -402,7 +506,30 @@ class Plan:
         return _pack(d, single=True)
 
     @classmethod
+    def _from_fast(cls, data: bytes, expect_id: int | None) -> Plan | None:
+        m = _fast("plan", data)
+        if m is None or not (_id_ok(m.id, expect_id) and m.seq >= 0 and m.t_ns >= 0 and m.t0_ns >= 0
+                             and _session_ok(m) and m.role in PLAN_ROLES):
+            return None
+        n = len(m.durations)
+        if not 1 <= n <= PLAN_MAX_SEGMENTS or len(m.coeffs) != n:
+            return None
+        try:
+            c = np.array(m.coeffs, dtype=float)
+        except ValueError:  # ragged
+            return None
+        d = np.array(m.durations, dtype=float)
+        if c.ndim != 3 or c.shape[1] != 4 or not 1 <= c.shape[2] <= PLAN_MAX_COEFFS or not (
+                np.isfinite(d).all() and (d > 0).all() and np.isfinite(c).all()):
+            return None
+        return cls(id=m.id, seq=m.seq, t_ns=m.t_ns, role=m.role, t0_ns=m.t0_ns, durations=d, coeffs=c,
+                   session=0 if m.session is _UNSET else m.session)
+
+    @classmethod
     def from_bytes(cls, data: bytes, expect_id: int | None = None) -> Plan:
+        fast = cls._from_fast(data, expect_id)
+        if fast is not None:
+            return fast
         r = _Reader("Plan", _unpack("Plan", data))
         vals: dict[str, Any] = {"id": r.int("id", 1), "seq": r.int("seq", 0), "t_ns": r.int("t_ns", 0),
                                 "role": r.str("role", PLAN_ROLES), "t0_ns": r.int("t0_ns", 0),
