@@ -89,8 +89,10 @@ class _Agent:
         self.core = AgentCore(s, self.id)
         self.events = EventSink(session, self.keys, f"agent/{self.id}", log)
         self.rejects = Rejects(self.events, log)
-        self.inbox = Inbox()
         self.lockstep = s.fleet.clock == "lockstep"
+        # A robot with a vehicle acts on its state: the clock before it and plans before their senders'
+        # done markers are read when the state or a marker wakes the loop (shell.runtime.Inbox).
+        self.inbox = Inbox(quiet={"clock", "plan", "rx"} if self.core.has_vehicle else {"plan", "rx"})
         listen = s.formation.listen if s.formation is not None else "auto"
         self.via_netem = (listen == "netem") or (listen == "auto" and s.netem is not None)
         # Traffic that follows the graph (issue 11): exactly the keys of the robots this one hears at some
@@ -129,6 +131,7 @@ class _Agent:
         self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
         self.ticks_run = 0
+        self.cpu0: tuple[float, float, int] | None = None
         self.epoch_ns = 0
         self.clock_ns = 0  # the latest fleet time the world announced
         self.offsets_ms: list[float] = []
@@ -262,6 +265,8 @@ class _Agent:
                                      f" (never alive: {', '.join(to.never_alive)})" if to.never_alive else "")
             waiting_since = None
             est = self.states.take(t_ns)
+            if not self.ticks_run:  # the flight's CPU is counted from the first tick (start-up apart)
+                self.cpu0 = (time.process_time(), time.thread_time(), t_ns)
             self._run_tick(t_ns, est)
             self.ticks_run += 1
             if t_ns >= end_ns:
@@ -271,11 +276,21 @@ class _Agent:
         self.events.emit(self.now_ns, "agent_end", solve_us=us[-2000:], dropped=dict(self.rejects.counts),
                          refused=dict(self.rejects.reasons), plans_refused=self.guard.counts(),
                          phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
-                         cpu_s=time.process_time(), ticks=self.ticks_run,
+                         cpu_s=time.process_time(), ticks=self.ticks_run, **self._flight_cpu(),
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
         time.sleep(0.2)
         return 0
+
+
+    def _flight_cpu(self) -> dict[str, float]:
+        """CPU from the first tick to the last: the whole process (Zenoh's threads too) and the main
+        thread, and the fleet time it covered — the per-robot cost of issue 11 (core-s per fleet s)."""
+        if self.cpu0 is None:
+            return {}
+        cpu, main, t0 = self.cpu0
+        return {"cpu_flight_s": time.process_time() - cpu, "cpu_main_s": time.thread_time() - main,
+                "flight_fleet_s": (self.now_ns - t0) * 1e-9}
 
 
 def main(cfg: AgentProcessConfig) -> int:

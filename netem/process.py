@@ -198,7 +198,8 @@ class _Netem:
         self.stats_ns = int(round(cfg.stats_period_s * _NS_PER_S))
         self.events = EventSink(session, self.keys, "netem", log)
         self.rejects = Rejects(self.events, log)
-        self.inbox = Inbox()
+        # In lockstep a plan is only held until its sender's done marker, which wakes the loop.
+        self.inbox = Inbox(quiet={"plan"} if self.lockstep else frozenset())
         # Traffic that follows the graph (issue 11): netem takes the plans (and, in lockstep, the done
         # markers) of the robots somebody hears, and forwards them along the edges of the graph only.
         listening = s.listening()

@@ -10,9 +10,8 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from formflight.wire.keys import Keys, parse_key
 from formflight.wire.messages import MAP_MARKERS, MESSAGE_TYPES, Event, WireError, max_payload, precheck
@@ -52,8 +51,9 @@ def key_kind(key: str) -> str:
     return "netem/config" if kind == "netem" else kind
 
 
-@dataclass(frozen=True)
-class Received:
+class Received(NamedTuple):
+    """One message as it arrived (a tuple: built on Zenoh's thread for every message)."""
+
     key: str
     payload: bytes
     wall_ns: int
@@ -66,13 +66,22 @@ class Inbox:
     size limit per key, a MessagePack map) and drops what fails without copying or queueing it; the
     inbox holds at most ``max_items``. Such early drops are counted here and handed to the shell's
     :class:`Rejects` by :meth:`take_early` (the callback runs on Zenoh's thread and never publishes).
+
+    Waking the main thread is most of what a message costs a robot (issue 11: ~15 µs of futex and
+    context switch each, against a few µs to queue it). Messages of ``quiet`` kinds are queued without
+    waking it: a robot with a vehicle cannot act on a ``clock`` or a plan alone, it reads them with the
+    state that follows (the world publishes its clock before the states, a plan comes before its
+    sender's done marker). A deque and a lock used as a one-bit signal, not a Condition: the callback
+    appends and releases, the main thread acquires with a timeout.
     """
 
-    def __init__(self, max_items: int = INBOX_MAX_ITEMS) -> None:
+    def __init__(self, max_items: int = INBOX_MAX_ITEMS, quiet: frozenset[str] | set[str] = frozenset()) -> None:
         self._items: collections.deque[Received] = collections.deque()
-        self._cv = threading.Condition()
+        self._signal = threading.Lock()
+        self._signal.acquire()  # held: nothing new since the main thread last looked
         self.max_items = int(max_items)
-        self._caps: dict[str, int] = {}
+        self.quiet = frozenset(quiet)
+        self._caps: dict[str, tuple[int, bool]] = {}
         self._early: dict[str, list] = {}  # key -> [count, first reason]
         self._early_lock = threading.Lock()
 
@@ -87,20 +96,27 @@ class Inbox:
                     e = self._early[key] = [0, why]
             e[0] += 1
 
+    def _notify(self) -> None:
+        try:
+            self._signal.release()
+        except RuntimeError:  # already signalled
+            pass
+
     def wake(self) -> None:
         """Let a waiting main thread look again (e.g. a liveliness change): an empty item on key ``wake``."""
-        with self._cv:
-            self._items.append(Received(WAKE_KEY, b"", time.time_ns()))
-            self._cv.notify()
+        self._items.append(Received(WAKE_KEY, b"", time.time_ns()))
+        self._notify()
 
     def callback(self, sample: Any) -> None:
         # The hot path of a flood: a few hundred ns of Python on top of Zenoh's own callback cost.
         key = str(sample.key_expr)
-        cap = self._caps.get(key)
-        if cap is None:
-            cap = max_payload(key_kind(key))
+        cached = self._caps.get(key)
+        if cached is None:
+            kind = key_kind(key)
+            cached = (max_payload(kind), kind in self.quiet)
             if len(self._caps) < _KIND_CACHE_MAX:
-                self._caps[key] = cap
+                self._caps[key] = cached
+        cap, quiet = cached
         zb = sample.payload
         n = len(zb)
         if n > cap:  # refused before the payload is even copied out of Zenoh
@@ -110,12 +126,11 @@ class Inbox:
         if not n or data[0] not in MAP_MARKERS:
             self._drop_early(key, "payload is not a MessagePack map" if n else "empty payload")
             return
-        rec = Received(key, data, time.time_ns())
-        with self._cv:
-            if len(self._items) < self.max_items:
-                self._items.append(rec)
-                self._cv.notify()
-                return
+        if len(self._items) < self.max_items:
+            self._items.append(Received(key, data, time.time_ns()))
+            if not quiet:
+                self._notify()
+            return
         self._drop_early(key, f"inbox full ({self.max_items} messages waiting)")
 
     def take_early(self) -> dict[str, tuple[int, str]]:
@@ -134,21 +149,30 @@ class Inbox:
         return zenoh.handlers.Callback(self.callback, indirect=False)
 
     def wait(self, timeout_s: float | None) -> bool:
-        """Block until something is queued (True) or the timeout passes (False)."""
-        with self._cv:
-            return self._cv.wait_for(lambda: bool(self._items), timeout=timeout_s)
+        """Block until something that wakes is queued, or the timeout passes; True when anything is queued."""
+        if not self._items:
+            self._signal.acquire(timeout=-1 if timeout_s is None else max(0.0, timeout_s))
+        return bool(self._items)
 
     def get(self, timeout_s: float | None) -> Received | None:
-        with self._cv:
-            if not self._cv.wait_for(lambda: bool(self._items), timeout=timeout_s):
-                return None
+        if not self.wait(timeout_s):
+            return None
+        try:
             return self._items.popleft()
+        except IndexError:
+            return None
 
     def drain(self) -> list[Received]:
-        with self._cv:
-            out = list(self._items)
-            self._items.clear()
+        out = []
+        pop = self._items.popleft
+        try:
+            while True:
+                out.append(pop())
+        except IndexError:
             return out
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 class EventSink:

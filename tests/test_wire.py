@@ -282,7 +282,8 @@ _GOOD = {
     Plan: {"id": 3, "seq": 4, "t_ns": 10, "role": "follower", "t0_ns": 10, "durations": [1.5],
            "coeffs": [[[0.5] * 12] * 4], "session": 9},
 }
-_ODD = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),
+_ODD = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1),
+                 st.floats(allow_nan=True, allow_infinity=True),
                  st.text(max_size=4), st.sampled_from(["attitude", "rotor", "off", "leader", "follower"]),
                  st.lists(st.one_of(st.floats(-2.0, 2.0), st.integers(-2, 2), st.booleans()), max_size=5),
                  st.just([[[0.1] * 3] * 4, [[0.2] * 3] * 4]), st.just([[[0.1] * 3] * 4, [[0.2] * 2] * 4]),

@@ -55,6 +55,11 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                 entry["dropped_messages"] = ev.get("details", {}).get("dropped", {})
                 if "cpu_s" in ev.get("details", {}):
                     entry["agent_cpu_s"] = ev["details"]["cpu_s"]
+                d = ev.get("details", {})
+                if d.get("flight_fleet_s"):
+                    # the robot's cost in flight (issue 11): core-s per fleet s, all its threads / the main one
+                    entry["cpu_per_fleet_s"] = d["cpu_flight_s"] / d["flight_fleet_s"]
+                    entry["main_thread_cpu_per_fleet_s"] = d["cpu_main_s"] / d["flight_fleet_s"]
                 if ev.get("details", {}).get("plans_received"):
                     entry["plan_age_on_arrival_ms"] = ev["details"].get("plan_age_ms")
                     entry["plans_received"] = ev["details"]["plans_received"]
