@@ -53,8 +53,9 @@ from formflight.shell.runtime import (
     scenario_from_args,
 )
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
+from formflight.wire.formation_change import FormationChange
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, Plan, State, Status
+from formflight.wire.messages import Clock, Command, FormationChangeRequest, Plan, State, Status
 from formflight.wire.scenario import Scenario
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
@@ -99,7 +100,8 @@ class _Agent:
         # time of the formation's schedule, and nothing whose rate grows with the fleet.
         self.hears = s.listening()[self.id]
         has_vehicle = {r.id: r.has_vehicle for r in s.robot}
-        subs = [self.keys.clock] + ([self.keys.state(self.id)] if self.core.has_vehicle else [])
+        subs = [self.keys.clock, self.keys.formation_change] + ([self.keys.state(self.id)] if self.core.has_vehicle
+                                                                 else [])
         if self.via_netem:
             subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
                                                                             else [])
@@ -178,6 +180,9 @@ class _Agent:
             if not self.inputs.answer(pk.source, msg.t_ns, horizon_ns=ref + self.tolerance_ns):
                 self.rejects.drop(self.now_ns, rec.key, f"ack.t_ns {msg.t_ns} of {pk.source} is ahead of the fleet "
                                                         "clock", reason="marker_ahead")
+        elif isinstance(msg, FormationChangeRequest):  # checked against the schedule by the core
+            self.core.on_formation_change(FormationChange(msg.t_s, msg.transition_s, msg.shape, msg.confidence,
+                                                          msg.graph), max(self.now_ns, self.clock_ns), msg.id)
 
     def _clock_offset(self, t_ns: int, wall_ns: int) -> None:
         """Realtime: this host's fleet time at arrival minus the world's stamp — clock offset plus
@@ -277,6 +282,7 @@ class _Agent:
                          refused=dict(self.rejects.reasons), plans_refused=self.guard.counts(),
                          phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
                          cpu_s=time.process_time(), ticks=self.ticks_run, **self._flight_cpu(),
+                         **self.core.end_figures(),
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
         time.sleep(0.2)

@@ -27,6 +27,7 @@ from formflight.wire.config import UNBOUNDED, ScenarioError, build, convert, one
 
 __all__ = [
     "JITTER_DISTS",
+    "LINKS_BY_PRESET",
     "DIRECTIONS",
     "PRESETS",
     "VEHICLE_LINKS",
@@ -44,6 +45,9 @@ JITTER_DISTS = ("uniform", "normal", "exponential")
 DIRECTIONS = ("tx", "both")
 VEHICLE_LINKS = ("cmd", "state")
 _STRUCT_KEYS = ("link", "outage", "partition", "neighbours", "vehicle")
+
+# Whether each preset emulates them by default (world.vehicle_links left out).
+LINKS_BY_PRESET = {"ideal": False, "lab": True}
 
 # Each preset names only what it sets; scenario keys given beside `preset` override it.
 PRESETS: dict[str, dict[str, Any]] = {

@@ -25,6 +25,7 @@ from formflight.wire.formation import FormationError, Shape, confidence_matrix
 from formflight.wire.formation_change import FormationChange, ShapeSchedule, default_min_separation_m
 from formflight.wire.netem_config import (
     LAB_VEHICLE_LINKS,
+    LINKS_BY_PRESET,
     LinkParams,
     NetemConfig,
     config_from_mapping,
@@ -179,11 +180,26 @@ class FormationConfig:
     listen: str = "auto"  # "auto": rx/<me>/plan/* when [netem] exists, else plan/*; or "netem" / "direct"
     min_separation_m: float | None = None  # None: 2 (arm + rotor radius) + 5 cm of the vehicle
     change: tuple[FormationChange, ...] = ()  # the shape schedule (wire/formation_change.py)
+    # Separation in the horizon QP (docs/formation.md): plans keep min_separation_m + separation_margin_m
+    # from the neighbours' plans; a neighbour unheard for longer than silent_after_s is kept away from
+    # with a radius growing at silent_growth_mps, forgotten once that exceeds silent_radius_max_m.
+    separation: bool = True
+    separation_margin_m: float = 0.05
+    silent_after_s: float = 0.25
+    silent_growth_mps: float = 0.25
+    silent_radius_max_m: float = 0.25
+    # The robots whose plans a follower keeps clear of: those whose slot comes within this of its own at
+    # some time of the schedule, besides the ones it hears (traffic flat in N; docs/formation.md).
+    separation_range_m: float = 1.5
 
     def _check(self, p: str) -> None:
         positive(f"{p}.horizon_s", self.horizon_s)
         if self.min_separation_m is not None:
             positive(f"{p}.min_separation_m", self.min_separation_m)
+        positive(f"{p}.separation_range_m", self.separation_range_m)
+        for k in ("separation_margin_m", "silent_after_s", "silent_growth_mps", "silent_radius_max_m"):
+            if not getattr(self, k) >= 0:
+                raise ScenarioError(f"{p}.{k}: must be >= 0, got {getattr(self, k)}")
         positive(f"{p}.replan_hz", self.replan_hz)
         positive(f"{p}.failure_timeout_s", self.failure_timeout_s)
         one_of(f"{p}.listen", self.listen, ("auto", "netem", "direct"))
@@ -364,7 +380,7 @@ class SpreadConfig:
 
 @dataclass(frozen=True)
 class WorldConfig:
-    preset: str = "ideal"  # "ideal": every plant effect off; "lab": the paper's lab (docs/plant.md)
+    preset: str = "lab"  # "lab": the paper's lab (docs/plant.md); "ideal": every plant effect off (debugging)
     mocap_hz: float = 100.0
     mocap_noise_m: float = 2e-4
     mocap_att_noise_rad: float = 1e-3
@@ -373,6 +389,7 @@ class WorldConfig:
     cmd_timeout_s: float = 0.25
     k_R: tuple[float, float, float] | None = None  # firmware attitude gains (N·m/rad); None: defaults
     k_Omega: tuple[float, float, float] | None = None
+    motor_comp_tau_s: float | None = None  # firmware motor-lag compensation: rotor response (s); None: default
     collisions: bool = True
     vehicle_links: bool | None = None  # the preset's command/state links when [netem.vehicle] is absent
     rotor: RotorConfig = field(default_factory=RotorConfig)
@@ -396,22 +413,25 @@ class WorldConfig:
             raise ScenarioError(f"{p}.mocap_latency_ms: {self.mocap_latency_ms} ms is beyond the 500 ms buffer")
         positive(f"{p}.mocap_vel_cutoff_hz", self.mocap_vel_cutoff_hz)
         positive(f"{p}.cmd_timeout_s", self.cmd_timeout_s)
+        if self.motor_comp_tau_s is not None and not 0.0 <= self.motor_comp_tau_s <= 1.0:
+            raise ScenarioError(f"{p}.motor_comp_tau_s: must be in [0, 1] s (0: no compensation), "
+                                f"got {self.motor_comp_tau_s}")
 
 
 @dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float = 100.0
     mode: str = "attitude"  # "attitude": firmware runs the attitude loop; "rotor": the agent does (slower)
-    omega_n_rad_s: float = 3.0  # position loop: ë + 2ζω_n ė + ω_n² e = 0 (docs/control.md)
-    zeta: float = 1.1
+    omega_n_rad_s: float = 5.0  # position loop: ë + 2ζω_n ė + ω_n² e = 0 (docs/control.md)
+    zeta: float = 0.9
     k_r: tuple[float, float, float] | None = None  # position gains (N/m); None: from omega_n_rad_s, zeta
     k_v: tuple[float, float, float] | None = None  # velocity gains (N·s/m)
-    rate_feedback: float = 0.5  # β: share of the feedback's derivative fed forward as Ω_d
+    rate_feedback: float = 0.7  # β: share of the feedback's derivative fed forward as Ω_d
     # Latency compensation and disturbance observer (agent/predictor.py, docs/control.md).
     predict: bool = True  # predict the state to when the command acts; false: the paper's eq. (2) as is
     cmd_delay_ms: float | None = None  # command path delay the agent assumes; None: from [netem.vehicle].cmd
     state_latency_ms: float | None = None  # age of a sample at measured_ns; None: world.mocap_latency_ms
-    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 2.0)  # (p, v, d) error poles, 1/s
+    observer_poles_rad_s: tuple[float, float, float] = (30.0, 30.0, 4.0)  # (p, v, d) error poles, 1/s
     disturbance_max_mps2: float = 3.0  # anti-windup clamp of the disturbance estimate, per axis
     drag_rate: float = 0.3  # share of the integral's velocity-correlated correction learnt as drag D v
     lead: bool = True  # send the plan's force ahead of the inner loop's lag (motors, attitude loop)
@@ -531,8 +551,10 @@ class Scenario:
 
     def listening(self) -> dict[int, tuple[int, ...]]:
         """``{i: robots whose plans i takes}``: every robot i has a weight on at some time of the formation's
-        schedule (``ShapeSchedule.hears``); a leader takes none. What a robot subscribes to (plans, done
-        markers) and what its lockstep inputs wait for: traffic that follows the graph (issue 11)."""
+        schedule (``ShapeSchedule.hears``) and, with separation on, every robot whose slot comes within
+        ``formation.separation_range_m`` of i's (``ShapeSchedule.near``); a leader takes none. What a robot
+        subscribes to (plans, done markers) and what its lockstep inputs wait for: traffic that follows the
+        graph (issue 11)."""
         return _listening(self)
 
     def plan_destinations(self) -> dict[int, tuple[int, ...]]:
@@ -545,11 +567,11 @@ class Scenario:
 
     @property
     def vehicle_links(self) -> dict[str, LinkParams]:
-        """The vehicle links the world emulates (``cmd``, ``state``): ``[netem.vehicle]`` when given, else
-        the lab's radio and state path when ``world.vehicle_links`` is on (default: on for "lab")."""
-        if self.netem is not None and "vehicle" in self.netem:
-            return self.netem_config.vehicle
-        on = self.world.vehicle_links if self.world.vehicle_links is not None else self.world.preset == "lab"
+        """The vehicle links the world emulates (``cmd``, ``state``): ``[netem.vehicle]`` when given, else the
+        lab's radio and state path (``LAB_VEHICLE_LINKS``) when ``world.vehicle_links`` is on — by default in "lab"."""
+        if self.netem and "vehicle" in self.netem:
+            return dict(self.netem_config.vehicle)
+        on = self.world.vehicle_links if self.world.vehicle_links is not None else LINKS_BY_PRESET[self.world.preset]
         return vehicle_links_from_mapping({"vehicle": LAB_VEHICLE_LINKS}) if on else {}
 
     @property
@@ -847,7 +869,13 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
 
 
 def _listening(s: Scenario) -> dict[int, tuple[int, ...]]:
-    if s.formation is None:
+    f = s.formation
+    if f is None:
         return {r.id: () for r in s.robot}
     sched = s.shape_schedule()
-    return {r.id: (() if r.role != "follower" else tuple(sorted(sched.hears(r.id)))) for r in s.robot}
+
+    def takes(i: int) -> set[int]:
+        near = sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
+        return sched.hears(i) | near
+
+    return {r.id: (() if r.role != "follower" else tuple(sorted(takes(r.id)))) for r in s.robot}

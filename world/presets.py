@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from formflight.wire.netem_config import LINKS_BY_PRESET
 from formflight.wire.scenario import (
     AeroConfig,
     BatteryConfig,
@@ -72,7 +73,6 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-_LINKS_ON = {"ideal": False, "lab": True}  # must agree with Scenario.vehicle_links
 
 _TABLES = {"rotor": RotorConfig, "aero": AeroConfig, "wind": WindConfig, "interaction": InteractionConfig,
            "imu": ImuConfig, "estimator": EstimatorConfig, "battery": BatteryConfig, "spread": SpreadConfig}
@@ -94,7 +94,7 @@ def resolve_world(w: WorldConfig) -> WorldConfig:
     wind = tables["wind"]
     if wind.gust_time_s is None and wind.gust_std_mps > 0:
         tables["wind"] = dataclasses.replace(wind, gust_time_s=wind.gust_length_m / wind.gust_std_mps)
-    links = w.vehicle_links if w.vehicle_links is not None else _LINKS_ON[w.preset]
+    links = w.vehicle_links if w.vehicle_links is not None else LINKS_BY_PRESET[w.preset]
     return dataclasses.replace(w, vehicle_links=links, **tables)
 
 

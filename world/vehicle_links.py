@@ -8,7 +8,7 @@ state published at tick k carries the newest sample the state link has delivered
 ``measured_ns`` saying when it was taken (a lost sample leaves the previous one in force). Off by
 default: without ``[netem.vehicle]`` nothing here runs — unless ``world.vehicle_links`` is on (the "lab"
 preset's default), which supplies the lab's ZigBee command link and mocap state path
-(``wire.netem_config.LAB_VEHICLE_LINKS``, docs/plant.md).
+(``wire.netem_config.LAB_VEHICLE_LINKS``, docs/plant.md; ``Scenario.vehicle_links``).
 """
 
 from __future__ import annotations
