@@ -95,7 +95,9 @@ def _in_force_error(run, i, t0_ns, t1_ns):
 def test_plan_topic_is_the_plan_in_force_in_every_phase(children, tmp_path):
     """plan/<i> carries what robot i flies in every phase: from takeoff to touchdown its truth stays
     near the latest plan it sent, and after the track every robot's last plan ends on the ground."""
-    scen, run = _fly(children, tmp_path, "inforce", ["leader.duration_s=8"])
+    # The ideal plant: this checks the wire contract (plan/<i> is what i flies), not how well the lab plant tracks;
+    # under the lab plant (issue 10) truth sits ~6 cm from the plan on the ground, which is the plant's, not the plan's.
+    scen, run = _fly(children, tmp_path, "inforce", ["leader.duration_s=8", 'world.preset="ideal"'])
     sch = scen.schedule
     takeoff = int((sch.takeoff_at_s + 0.05) * _NS)
     after_track = int((scen.track_end_s + 0.05) * _NS)
