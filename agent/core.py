@@ -470,9 +470,8 @@ class AgentCore:
             st["weights"] = dict(self.neighbours.weights)
             st["ages"] = {j: min(a, 1e6) for j, a in self.neighbours.ages(t_ns).items()}
         if self.solve_s:
-            us = np.asarray(self.solve_s) * 1e6
-            st["figures"] = {"solve_us_p50": float(np.percentile(us, 50)), "solve_us_p99": float(np.percentile(us, 99)),
-                             "solves": float(len(us))}
+            p50, p99 = np.percentile(np.asarray(self.solve_s) * 1e6, (50, 99)).tolist()
+            st["figures"] = {"solve_us_p50": p50, "solve_us_p99": p99, "solves": float(len(self.solve_s))}
         if self.separation is not None and not self.is_leader:
             st["figures"].update({f"separation_{k}": float(v) for k, v in self.separation_counts.items()})
         return st

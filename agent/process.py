@@ -55,12 +55,15 @@ from formflight.shell.runtime import (
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.formation_change import FormationChange
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, FormationChangeRequest, Plan, State, Status
+from formflight.wire.messages import Clock, Command, CommandMarker, FormationChangeRequest, Plan, State, Status
 from formflight.wire.scenario import Scenario
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
 __all__ = ["AgentProcessConfig", "main", "cli"]
+
+# A neighbour's cmd/<j> is only its done marker here: read as one (same checks, no setpoint arrays).
+_MARKERS = {"cmd": CommandMarker}
 
 
 def session_id(s: Scenario, robot_id: int) -> int:
@@ -147,7 +150,8 @@ class _Agent:
         ref = max(self.clock.t_ns, self.now_ns, 0)
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
-        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns)
+        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns,
+                     types=_MARKERS)
         if msg is None:
             return
         pk = parse_key(rec.key)
@@ -170,7 +174,7 @@ class _Agent:
         elif isinstance(msg, Plan):
             if msg.id != self.id:
                 self.gate.hold((rec.key, msg), msg.t_ns, msg.id)
-        elif isinstance(msg, Command):
+        elif isinstance(msg, CommandMarker):
             v = self.markers.offer(msg.id, msg.session, msg.seq, msg.t_ns, ref + self.tolerance_ns, ref)
             if not v:
                 self.rejects.refuse(self.now_ns, rec.key, v)

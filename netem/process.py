@@ -73,7 +73,7 @@ from formflight.shell.runtime import (
 )
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, Plan
+from formflight.wire.messages import Clock, CommandMarker, Plan
 from formflight.wire.netem_config import NetemConfig, config_from_mapping, link_params_from_mapping
 from formflight.wire.scenario import Scenario
 
@@ -85,6 +85,9 @@ __all__ = [
     "main",
     "cli",
 ]
+
+# cmd/<i> is only robot i's done marker here: read as one (same checks, no setpoint arrays).
+_MARKERS = {"cmd": CommandMarker}
 
 _NS_PER_S = 1_000_000_000
 _STRUCT_KEYS = ("link", "outage", "partition", "neighbours")
@@ -263,7 +266,7 @@ class _Netem:
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
         msg = decode(rec, self.rejects, now_ns=None if is_clock or not self.clock.started else ref,
-                     tolerance_ns=self.tolerance_ns)
+                     tolerance_ns=self.tolerance_ns, types=_MARKERS)
         if msg is None:
             return
         if is_clock:
@@ -278,7 +281,7 @@ class _Netem:
         horizon = ref + self.tolerance_ns if self.clock.started else None
         if isinstance(msg, Plan):
             self._on_plan(rec, msg)
-        elif isinstance(msg, Command):
+        elif isinstance(msg, CommandMarker):
             v = self.markers.offer(msg.id, msg.session, msg.seq, msg.t_ns, horizon, ref)
             if not v:
                 self.rejects.refuse(self.now_ns, rec.key, v)

@@ -30,6 +30,7 @@ __all__ = [
     "Event",
     "FormationChangeRequest",
     "MESSAGE_TYPES",
+    "CommandMarker",
     "COMMAND_MODES",
     "PLAN_ROLES",
     "PLAN_MAX_SEGMENTS",
@@ -183,7 +184,7 @@ def _vec(a: np.ndarray) -> list[float]:
 
 def _frozen_array(a, shape: tuple[int, ...] | None = None) -> np.ndarray:
     out = np.array(a, dtype=float)
-    if shape is not None:
+    if shape is not None and out.shape != shape:
         out = out.reshape(shape)
     out.setflags(write=False)
     return out
@@ -461,6 +462,34 @@ class Command:
             if np.any(vals["f"] < 0):
                 raise r.fail("f", "rotor thrusts must be >= 0 N")
         return cls(**vals)
+
+
+@dataclass(frozen=True)
+class CommandMarker:
+    """What a lockstep participant other than the world (netem, a follower listening directly) reads of
+    ``cmd/<i>``: that robot i answered tick ``t_ns`` — its id, session, seq, stamp and mode. The payload
+    is checked exactly as :meth:`Command.from_bytes` checks it (same verdict, same error), but the
+    setpoint arrays are not built (issue 11: three frozen numpy arrays per neighbour per tick were a
+    sixth of a follower's decoding)."""
+
+    KIND: ClassVar[str] = "cmd"
+    id: int
+    seq: int
+    t_ns: int
+    mode: str
+    session: int = 0
+
+    @classmethod
+    def from_bytes(cls, data: bytes, expect_id: int | None = None) -> CommandMarker:
+        m = _fast("cmd", data)
+        if m is not None and _id_ok(m.id, expect_id) and m.seq >= 0 and m.t_ns >= 0 and _session_ok(m) and (
+                (m.mode == "attitude" and m.thrust is not _UNSET and m.q_d is not _UNSET and m.w_d is not _UNSET
+                 and _finite((m.thrust,), m.q_d, m.w_d) and m.thrust >= 0 and _unit(m.q_d) is not None)
+                or (m.mode == "rotor" and m.f is not _UNSET and _finite(m.f) and min(m.f) >= 0)
+                or m.mode == "off"):
+            return cls(m.id, m.seq, m.t_ns, m.mode, 0 if m.session is _UNSET else m.session)
+        c = Command.from_bytes(data, expect_id)  # the reader: takes what it takes, raises what it raises
+        return cls(c.id, c.seq, c.t_ns, c.mode, c.session)
 
 
 @dataclass(frozen=True, eq=False)

@@ -129,6 +129,8 @@ class PiecewisePolynomial:
         if not 0 <= derivative <= MAX_DERIVATIVE:
             raise ValueError(f"derivative must be in 0..{MAX_DERIVATIVE}, got {derivative}")
         scalar = np.ndim(t_ns) == 0
+        if scalar:  # one time (the guard, the FSM, the park point): the scalar path, no vector machinery
+            return self.derivatives(t_ns, derivative)[derivative]
         t_rel = (np.atleast_1d(np.asarray(t_ns, dtype=np.int64)) - self.t0_ns).astype(float) * 1e-9
         k, tau, inside = self._locate(t_rel)
         c = self._dcoeffs[derivative][k]  # (len, A, n+1-r)
