@@ -149,6 +149,7 @@ class AgentCore:
             track_start_ns=self.track_start_ns, track_end_ns=self.track_end_ns,
             hover_s=sch.hover_s, land_s=sch.land_s))
         self.solve_s: list[float] = []
+        self.solve_cpu_s: list[float] = []  # the follower's QPs in CPU time (a loaded host preempts the wall clock)
         self.plan_seq = 0
         self.last_plan: PiecewisePolynomial | None = None  # the plan this robot tracks (and broadcasts)
         self.transmitting = True
@@ -304,7 +305,11 @@ class AgentCore:
         goto, track, hover, land): sent when it changes and re-sent at the broadcast rate, so a
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
-        if self.transmitting and in_force is not None and (due or in_force is not self._published):
+        # On the ground before takeoff the hold is rebuilt at every tick from the measured position (mocap
+        # noise): the same plan, not a change — re-sent at the broadcast rate only (it was 100 Hz, twice a
+        # follower's radio budget for the first half second; docs/performance.md).
+        changed = in_force is not self._published and self.fsm.phase is not FlightPhase.IDLE
+        if self.transmitting and in_force is not None and (due or changed):
             out.plan = self._published = in_force
 
     def _measure(self, est: StateEstimate) -> None:
@@ -448,6 +453,7 @@ class AgentCore:
             if h.last_separation == "constrained":
                 self.separation_counts["constrained"] += 1
         self.solve_s.append(h.last_solve_s)
+        self.solve_cpu_s.append(h.last_solve_cpu_s)
         return plan
 
     def _park(self, t_ns: int, out: TickOutput) -> None:
@@ -482,7 +488,7 @@ class AgentCore:
     def end_figures(self) -> dict[str, Any]:
         """What the shell adds to its ``agent_end`` event: the separation counts and the solve times of
         the replans whose separation rows were active (µs)."""
-        return {"separation": dict(self.separation_counts),
+        return {"separation": dict(self.separation_counts), "solve_cpu_us": [x * 1e6 for x in self.solve_cpu_s[-2000:]],
                 "constrained_solve_us": [x * 1e6 for x in self.constrained_solve_s[-2000:]]}
 
     @property

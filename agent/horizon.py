@@ -281,6 +281,7 @@ class RecedingHorizonPlanner:
         self._stack: tuple | None = None  # the neighbours' stacked coefficients, see _tables_for
         self._n1 = n1
         self.last_solve_s = 0.0
+        self.last_solve_cpu_s = 0.0  # CPU time of this thread in the last update (preemption excluded)
         self.last_separation = "off"  # "off" | "free" (no row active) | "constrained" | "infeasible"
         self.separation: SeparatingPlanes | None = None
         self._raw: tuple | None = None  # the last samples of the neighbours' plans (see _desired_samples)
@@ -526,7 +527,7 @@ class RecedingHorizonPlanner:
             SeparationInfeasible: no plan keeps the separation (``last_separation`` is "infeasible"; the
                 caller falls back, e.g. to :meth:`brake`).
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             d = self._initial(initial)
             xd = self._samples(t_c_ns, d, plans, weights, shape_to)
@@ -537,6 +538,7 @@ class RecedingHorizonPlanner:
             return self._plan(t_c_ns, coeffs)
         finally:
             self.last_solve_s = time.perf_counter() - t0
+            self.last_solve_cpu_s = time.thread_time() - c0
 
     def _plan(self, t_c_ns: int, coeffs: np.ndarray) -> PiecewisePolynomial:
         return PiecewisePolynomial(int(t_c_ns), self._segs, coeffs.reshape(-1, self._n1, AXES).transpose(0, 2, 1))
@@ -630,7 +632,7 @@ class RecedingHorizonPlanner:
         warp stops at τ = T having covered T/2 of the path; T = 2.1875 ‖v‖ / ``decel_mps2`` (b′ peaks at
         2.1875) within [0.5 s, t_h]. Solved through the KKT path like any replan (eq. 7 against that x_d).
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         d = self._initial(initial)
         K = self._k + 1
         if K > 5:
@@ -655,6 +657,7 @@ class RecedingHorizonPlanner:
         xd = np.stack(xs, axis=1).reshape(-1, AXES)  # rows (node q, derivative j)
         plan = self._plan(t_c_ns, self._p_mat @ xd + self._g_mat @ d)
         self.last_solve_s = time.perf_counter() - t0
+        self.last_solve_cpu_s = time.thread_time() - c0
         return plan
 
     def solve_with_piqp(

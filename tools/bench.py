@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -32,7 +33,8 @@ from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock, Plan
 from formflight.wire.scenario import load_scenario, scenario_path
 
-__all__ = ["main", "bench_se3", "bench_control_tick", "bench_lockstep", "bench_netem", "bench_reject", "bench_flood",
+__all__ = ["main", "bench_scale", "scale_table", "scale_plot",
+           "bench_se3", "bench_control_tick", "bench_lockstep", "bench_netem", "bench_reject", "bench_flood",
            "bench_secure"]
 
 
@@ -358,6 +360,195 @@ def bench_secure() -> dict[str, Any]:
             if plain["real_time_factor"] and secure["real_time_factor"] else None}
 
 
+def _load() -> tuple[float, float, float]:
+    return tuple(float(x) for x in Path("/proc/loadavg").read_text().split()[:3])  # type: ignore[return-value]
+
+
+def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, duration_s: float = 8.0,
+                rho: float | None = None, out_dir: Path | None = None,
+                progress: Any = None) -> dict[str, dict[str, Any]]:
+    """The fleet at N robots (issue 11): a ``grid`` of N (the leader and N-1 followers each hearing its
+    ``neighbours`` nearest, ``formflight scenario``), the paper's course of ``duration_s``, lockstep, the lab
+    plant, flown through the real processes one N after another; every figure read from its summary.json.
+    ``rho``: through netem with that success probability (else each robot listens directly). ``{N: figures}``.
+    """
+    from formflight.tools.launch import LaunchConfig, launch
+    from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
+
+    res: dict[str, dict[str, Any]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(out_dir) if out_dir is not None else Path(tmp)
+        for n in robots:
+            spec = ScenarioSpec("grid", int(n), neighbours=neighbours, duration_s=duration_s, success_prob=rho)
+            scen_file = base / f"grid{n}.toml"
+            scen_file.parent.mkdir(parents=True, exist_ok=True)
+            scen_file.write_text(scenario_toml(spec))
+            run = base / f"grid{n}"
+            load0 = _load()
+            t0 = time.monotonic()
+            rc = launch(LaunchConfig(scenario_path=scen_file, out_dir=run, progress=False, log_level="WARNING",
+                                     print_summary=False, startup_timeout_s=120.0))
+            wall = time.monotonic() - t0
+            summ = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+            res[str(n)] = r = _scale_figures(summ, n)
+            r.update(exit=rc, launch_wall_s=wall, load_before=load0, load_after=_load(), cores=os.cpu_count())
+            if progress is not None:
+                progress(n, r)
+    return res
+
+
+def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
+    robots = summ.get("robots", {})
+    fol = [r for r in robots.values() if r.get("role") == "follower"]
+    lead = [r for r in robots.values() if r.get("role") != "follower"]
+
+    def vals(rows: list[dict[str, Any]], key: str) -> list[float]:
+        return [float(r[key]) for r in rows if r.get(key) is not None]
+
+    def mean(xs: list[float]) -> float | None:
+        return float(np.mean(xs)) if xs else None
+
+    world = summ.get("world") or {}
+    rec = summ.get("recorder") or {}
+    wall = summ.get("wall_time_s") or None
+    fleet = summ.get("duration_s") or None
+    nt = summ.get("netem_totals") or {}
+    ticks = (world.get("steps") or 0) / 10 or None  # 10 physics steps per 100 Hz tick
+    qp = [float(r["solve_us"]["p99"]) for r in fol if r.get("solve_us")]
+    qp_cpu = [float(r["solve_cpu_us"]["p99"]) for r in fol if r.get("solve_cpu_us")]
+    return {
+        "robots": n, "complete": summ.get("complete"), "real_time_factor": summ.get("real_time_factor"),
+        "wall_s": wall, "fleet_s": fleet,
+        "cpu_per_follower_per_fleet_s": mean(vals(fol, "cpu_per_fleet_s")),
+        "cpu_per_follower_per_fleet_s_max": max(vals(fol, "cpu_per_fleet_s"), default=None),
+        "main_thread_cpu_per_follower_per_fleet_s": mean(vals(fol, "main_thread_cpu_per_fleet_s")),
+        "cpu_leader_per_fleet_s": mean(vals(lead, "cpu_per_fleet_s")),
+        "cpu_per_robot_per_fleet_s": mean(vals(fol + lead, "cpu_per_fleet_s")),
+        "world_step_us_per_vehicle": world.get("step_us_per_vehicle"),
+        "world_publish_us_per_tick": (world["publish_cpu_s"] * 1e6 / ticks) if ticks and world.get("publish_cpu_s")
+        else None,
+        "world_cpu_per_fleet_s": (world["cpu_s"] / fleet) if fleet and world.get("cpu_s") else None,
+        "recorder_written": rec.get("written"), "recorder_dropped": rec.get("dropped_total"),
+        "recorder_msg_per_wall_s": (rec["written"] / wall) if wall and rec.get("written") else None,
+        "recorder_msg_per_fleet_s": (rec["written"] / fleet) if fleet and rec.get("written") else None,
+        "recorder_queue_peak_items": rec.get("queue_peak_items"),
+        "netem_links": nt.get("links"),
+        "netem_deliveries_per_fleet_s": nt.get("deliveries_per_fleet_s"),
+        "netem_deliveries_per_wall_s": (nt["delivered"] / wall) if wall and nt.get("delivered") else None,
+        "startup_s": summ.get("startup_s"),
+        "agent_startup_s_max": (summ.get("agent_startup_s") or {}).get("max"),
+        "rss_per_agent_mb": (summ.get("rss_per_agent_mb") or {}).get("median"),
+        "radio_kbps_peak_1s_follower_max": max(vals(fol, "radio_kbps_peak_1s"), default=None),
+        "radio_kbps_peak_1s_leader": max(vals(lead, "radio_kbps_peak_1s"), default=None),
+        "radio_kbps_mean_follower": mean(vals(fol, "radio_kbps")),
+        "qp_p99_us_max": max(qp, default=None), "qp_p99_us_median": float(np.median(qp)) if qp else None,
+        "qp_cpu_p99_us_max": max(qp_cpu, default=None),
+        "qp_cpu_p99_us_median": float(np.median(qp_cpu)) if qp_cpu else None,
+        "collisions": len(summ.get("collisions") or []),
+    }
+
+
+def scale_table(res: dict[str, dict[str, Any]]) -> str:
+    """The bench's figures as a Markdown table (docs/performance.md)."""
+    cols = [("N", "robots", "{}"), ("RTF", "real_time_factor", "{:.2f}"),
+            ("CPU/follower (core-s per fleet s)", "cpu_per_follower_per_fleet_s", "{:.3f}"),
+            ("max", "cpu_per_follower_per_fleet_s_max", "{:.3f}"),
+            ("main thread", "main_thread_cpu_per_follower_per_fleet_s", "{:.3f}"),
+            ("leader", "cpu_leader_per_fleet_s", "{:.3f}"),
+            ("world µs/step/vehicle", "world_step_us_per_vehicle", "{:.1f}"),
+            ("world publish µs/tick", "world_publish_us_per_tick", "{:.0f}"),
+            ("recorder msg/s (wall)", "recorder_msg_per_wall_s", "{:.0f}"), ("drops", "recorder_dropped", "{}"),
+            ("queue peak", "recorder_queue_peak_items", "{}"),
+            ("netem deliveries/s (wall)", "netem_deliveries_per_wall_s", "{:.0f}"),
+            ("startup s", "startup_s", "{:.1f}"), ("RSS/agent MB", "rss_per_agent_mb", "{:.0f}"),
+            ("radio kbps peak (follower max / leader)", None, ""), ("QP p99 µs wall (max)", "qp_p99_us_max", "{:.0f}"),
+            ("QP p99 µs CPU (median / max)", None, ""),
+            ("load (1 min, before/after)", None, "")]
+
+    def cell(r: dict[str, Any], key: str | None, fmt: str, title: str) -> str:
+        if title.startswith("radio"):
+            a, b = r.get("radio_kbps_peak_1s_follower_max"), r.get("radio_kbps_peak_1s_leader")
+            return f"{'-' if a is None else f'{a:.1f}'} / {'-' if b is None else f'{b:.1f}'}"
+        if title.startswith("QP p99 µs CPU"):
+            a, b = r.get("qp_cpu_p99_us_median"), r.get("qp_cpu_p99_us_max")
+            return "-" if a is None else f"{a:.0f} / {b:.0f}"
+        if title.startswith("load"):
+            return f"{r['load_before'][0]:.1f} / {r['load_after'][0]:.1f}"
+        v = r.get(key) if key else None
+        return "-" if v is None else fmt.format(v)
+
+    lines = ["| " + " | ".join(c[0] for c in cols) + " |", "|" + "---|" * len(cols)]
+    for r in res.values():
+        lines.append("| " + " | ".join(cell(r, k, f, t) for t, k, f in cols) + " |")
+    return "\n".join(lines)
+
+
+def scale_plot(res: dict[str, dict[str, Any]], path: Path) -> Path:
+    """The curve: RTF and CPU per follower per fleet second against N (log N), with the targets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in res.values() if r.get("real_time_factor") is not None]
+    ns = [r["robots"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    a.plot(ns, [r["real_time_factor"] for r in rows], "o-")
+    a.plot([16, 64], [1.0, 0.3], "rv", label="target (≥)")
+    a.set(xscale="log", xlabel="robots N", ylabel="lockstep RTF", title="real-time factor (2 cores)")
+    a.legend()
+    fol = [r for r in rows if r.get("cpu_per_follower_per_fleet_s") is not None]
+    b.plot([r["robots"] for r in fol], [r["cpu_per_follower_per_fleet_s"] for r in fol], "o-", label="all threads")
+    b.plot([r["robots"] for r in fol], [r["main_thread_cpu_per_follower_per_fleet_s"] for r in fol], "s--",
+           label="main thread")
+    b.axhline(0.05, color="r", lw=0.8, label="target 0.05")
+    b.set(xscale="log", xlabel="robots N", ylabel="core-s per fleet s", title="CPU per follower")
+    b.legend()
+    for ax in (a, b):
+        ax.set_xticks(ns, [str(n) for n in ns])
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def scale_main(argv: Sequence[str]) -> int:
+    """``formflight bench scale``."""
+    ap = argparse.ArgumentParser(prog="formflight bench scale", description=bench_scale.__doc__.splitlines()[0])
+    ap.add_argument("--robots", default="1,4,16,64", help="the fleet sizes, comma separated (default 1,4,16,64)")
+    ap.add_argument("--neighbours", type=int, default=3, help="k: each follower hears its k nearest (default 3)")
+    ap.add_argument("--duration-s", type=float, default=8.0, help="the leader's course (s, default 8)")
+    ap.add_argument("--rho", type=float, default=None, help="through netem with this success probability")
+    ap.add_argument("--out", type=Path, default=None, help="keep the scenarios and run folders here")
+    ap.add_argument("--plot", type=Path, default=None, help="write the curve as a PNG here")
+    ap.add_argument("--json", action="store_true", help="print one JSON object (units in the key names)")
+    a = ap.parse_args(argv)
+    ns = [int(x) for x in a.robots.split(",") if x.strip()]
+
+    def show(n: int, r: dict[str, Any]) -> None:
+        if not a.json:
+            print(f"N={n:<3} RTF {_f(r['real_time_factor'])}  CPU/follower {_f(r['cpu_per_follower_per_fleet_s'])} "
+                  f"core-s per fleet s (main {_f(r['main_thread_cpu_per_follower_per_fleet_s'])})  world "
+                  f"{_f(r['world_step_us_per_vehicle'])} µs/step/vehicle  recorder {_f(r['recorder_msg_per_wall_s'])} "
+                  f"msg/s, {r['recorder_dropped']} dropped  netem {_f(r['netem_deliveries_per_wall_s'])} deliveries/s  "
+                  f"startup {_f(r['startup_s'])} s  RSS/agent {_f(r['rss_per_agent_mb'])} MB  radio peak "
+                  f"{_f(r['radio_kbps_peak_1s_follower_max'])} / {_f(r['radio_kbps_peak_1s_leader'])} kbps  "
+                  f"QP p99 {_f(r['qp_p99_us_max'])} µs wall, {_f(r['qp_cpu_p99_us_max'])} CPU  "
+                  f"(load {r['load_before'][0]:.1f} -> {r['load_after'][0]:.1f}, "
+                  f"{r['cores']} cores; exit {r['exit']})", flush=True)
+
+    res = bench_scale(ns, a.neighbours, a.duration_s, a.rho, a.out, progress=show)
+    if a.plot is not None:
+        scale_plot(res, a.plot)
+    if a.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(scale_table(res))
+    return 0
+
+
 _ALL = {"minsnap", "horizon", "se3", "world", "lockstep", "formation", "deploy", "netem", "reject", "flood", "secure"}
 
 
@@ -366,7 +557,11 @@ def _f(x: object) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="formflight bench", description=__doc__.splitlines()[0])
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["scale"]:  # `formflight bench scale ...`: the fleet at N robots (minutes per N)
+        return scale_main(argv[1:])
+    ap = argparse.ArgumentParser(prog="formflight bench", description=__doc__.splitlines()[0],
+                                 epilog="formflight bench scale --help: the fleet at N = 1, 4, 16, 64 robots")
     ap.add_argument("--only", action="append", default=[],
                     choices=sorted(_ALL), help="run only these")
     ap.add_argument("--json", action="store_true",

@@ -31,6 +31,7 @@ its URL lands in ``view``, a readiness file like ``endpoint``) and the world wai
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import errno
 import json
@@ -48,7 +49,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from formflight.shell.lockstep import fleet_clock
-from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session
+from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
@@ -85,6 +86,16 @@ class _Proc:
     tail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_TAIL_LINES))
     log_error: str | None = None
     reader: threading.Thread | None = None
+    spawned_at: float = field(default_factory=time.monotonic)
+    ready_at: float | None = None  # when its liveliness token appeared (the launcher watches them)
+    rss_peak_kb: int | None = None  # VmHWM, sampled from /proc while it runs
+
+    @property
+    def token(self) -> str | None:
+        """Its liveliness name (agent<i> declares agent/<i>; the router declares none)."""
+        if self.name.startswith("agent"):
+            return f"agent/{self.name[5:]}"
+        return None if self.name == "router" else self.name
 
 
 def _tail(p: _Proc, n: int = 20) -> str:
@@ -142,20 +153,71 @@ class _Progress:
         self.t_s = 0.0
         self._last = 0.0
 
-    def update(self, t_s: float) -> None:
+    def update(self, t_s: float, waiting: Sequence[str] = (), total: int = 0) -> None:
+        """The fleet time so far; before the first tick, the processes not yet ready (``waiting`` of ``total``)."""
         self.t_s = t_s
         now = time.monotonic()
         if not self.enabled or now - self._last < 0.1:
             return
         self._last = now
-        frac = min(1.0, t_s / self.total_s)
-        bar = "#" * int(frac * 30)
-        sys.stderr.write(f"\r[{bar:<30}] {t_s:6.2f} / {self.total_s:.2f} s fleet time")
+        if waiting:
+            sys.stderr.write(f"\r\x1b[Kstarting: {total - len(waiting)}/{total} ready; waiting for "
+                             f"{_names(waiting)}")
+        else:
+            frac = min(1.0, t_s / self.total_s)
+            bar = "#" * int(frac * 30)
+            sys.stderr.write(f"\r\x1b[K[{bar:<30}] {t_s:6.2f} / {self.total_s:.2f} s fleet time")
         sys.stderr.flush()
 
     def close(self) -> None:
         if self.enabled:
             sys.stderr.write("\n")
+
+
+def _names(names: Sequence[str], width: int = 60) -> str:
+    """``agent3, agent17, netem`` — cut to about ``width`` characters with ``(+n more)``."""
+    out: list[str] = []
+    for k, n in enumerate(names):
+        if out and len(", ".join([*out, n])) > width:
+            return ", ".join(out) + f" (+{len(names) - k} more)"
+        out.append(n)
+    return ", ".join(out)
+
+
+def _rss_peak_kb(pid: int) -> int | None:
+    """The peak resident set (VmHWM, kB) of a live process, None once it is gone (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _sample_rss(procs: Sequence[_Proc]) -> None:
+    for p in procs:
+        if p.popen.poll() is None:
+            kb = _rss_peak_kb(p.popen.pid)
+            if kb is not None:
+                p.rss_peak_kb = max(kb, p.rss_peak_kb or 0)
+
+
+def _process_figures(procs: Sequence[_Proc], t_launch: float, t_first_tick: float | None) -> dict[str, Any]:
+    """``summary.json``'s start-up and memory figures: per process its start-up time (spawn → its liveliness
+    token) and peak RSS; the fleet's start-up (launch → first tick) and the agents' RSS (median, max)."""
+    per = {p.name: {"startup_s": None if p.ready_at is None else round(p.ready_at - p.spawned_at, 3),
+                    "rss_peak_mb": None if p.rss_peak_kb is None else round(p.rss_peak_kb / 1024, 1)} for p in procs}
+    agents = sorted(p.rss_peak_kb / 1024 for p in procs if p.name.startswith("agent") and p.rss_peak_kb)
+    up = [p.ready_at - p.spawned_at for p in procs if p.name.startswith("agent") and p.ready_at is not None]
+    out: dict[str, Any] = {"processes": per,
+                           "startup_s": None if t_first_tick is None else round(t_first_tick - t_launch, 3)}
+    if agents:
+        out["rss_per_agent_mb"] = {"median": round(agents[len(agents) // 2], 1), "max": round(agents[-1], 1)}
+    if up:
+        out["agent_startup_s"] = {"median": round(sorted(up)[len(up) // 2], 3), "max": round(max(up), 3)}
+    return out
 
 
 def _die_with_parent() -> None:
@@ -267,6 +329,9 @@ def launch(cfg: LaunchConfig) -> int:
     # but never faster than max_rtf nor past the run's end.
     clock = fleet_clock(scen, int(round(1e9 / scen.control.rate_hz)), cut_gap_ns=0)
     clock_lock = threading.Lock()
+    t_launch = time.monotonic()
+    t_first_tick: float | None = None
+    stack = contextlib.ExitStack()
     try:
         secure = _Secure(out, scen, port, view=cfg.view) if cfg.secure else None
         if secure is not None:
@@ -294,6 +359,17 @@ def launch(cfg: LaunchConfig) -> int:
         if secure is None:
             _wait_port(port, cfg.startup_timeout_s, world)
         (out / "endpoint").write_text(hub + "\n")  # readiness signal: where to connect to watch the run
+        # The launcher's own session, before the others start: it sees each process's liveliness token
+        # appear (its start-up time) and the clock. Every other process starts at once, in parallel; the
+        # world waits for all their tokens before the first tick (docs/performance.md, start-up).
+        session = stack.enter_context(open_session(watch_ep))
+        seen: dict[str, float] = {}  # liveliness name -> when its token first appeared
+
+        def on_alive(name: str, alive: bool) -> None:
+            if alive:
+                seen.setdefault(name, time.monotonic())
+
+        stack.callback(watch_alive(session, scen.fleet.name, on_alive).undeclare)
         procs.append(_spawn("recorder", ["tools.record", "--fleet", scen.fleet.name, "--out", str(out / "run.mcap"),
                                          *conn("recorder")], logs, env))
         if scen.netem is not None:
@@ -321,53 +397,65 @@ def launch(cfg: LaunchConfig) -> int:
             with clock_lock:
                 return max(clock.t_ns, 0) * 1e-9
 
-        with open_session(watch_ep) as session:
-            import zenoh
+        import zenoh
 
-            sub = session.declare_subscriber(keys.clock, zenoh.handlers.RingChannel(16))
-            reported: set[str] = set()
-            while True:
-                if signalled:
-                    status = 130 if signalled[0] == "SIGINT" else 143
-                    reasons.append(f"interrupted by {signalled[0]}")
-                    break
-                progress.update(fleet_s())
-                for rid, t_s in list(crash_at.items()):
-                    if fleet_s() >= t_s:
-                        agents[rid].expected_exit = True
-                        agents[rid].popen.kill()
-                        del crash_at[rid]
-                if world.popen.poll() is not None:
-                    world_rc = world.popen.returncode
-                    if world_rc != 0:
-                        status = 1
-                        reasons.append(f"the world exited with status {world_rc}")
-                        _report_death(world, "without physics and the fleet clock the fleet stops")
-                    break
-                # An agent exits 0 once it has answered the last tick, possibly just before the world
-                # does; only a non-zero exit (a crash, a refused start) is a death.
-                dead = [p for p in procs if p is not world and not p.expected_exit and p.name not in reported
-                        and p.popen.poll() not in (None, 0)]
-                for p in dead:
-                    reported.add(p.name)
-                    deaths.append({"process": p.name, "status": p.popen.returncode, "fleet_time_s": fleet_s()})
-                    if lockstep or p.name == "router":
-                        _report_death(p, "the fleet stops")
-                    else:
-                        _report_death(p, _carry_on(p.name))
-                if dead and (lockstep or any(p.name == "router" for p in dead)):
+        sub = session.declare_subscriber(keys.clock, zenoh.handlers.RingChannel(16))
+        reported: set[str] = set()
+        starting = [p for p in procs if p.token is not None]
+        last_rss = 0.0
+        while True:
+            if signalled:
+                status = 130 if signalled[0] == "SIGINT" else 143
+                reasons.append(f"interrupted by {signalled[0]}")
+                break
+            t_fleet = fleet_s()
+            if t_first_tick is None and clock.t_ns >= 0 and clock.started:
+                t_first_tick = time.monotonic()
+            waiting = [p.name for p in starting if p.token not in seen] if t_first_tick is None else []
+            progress.update(t_fleet, waiting, len(starting))
+            if time.monotonic() - last_rss >= 1.0:
+                last_rss = time.monotonic()
+                _sample_rss(procs)
+            for rid, t_s in list(crash_at.items()):
+                if fleet_s() >= t_s:
+                    agents[rid].expected_exit = True
+                    agents[rid].popen.kill()
+                    del crash_at[rid]
+            if world.popen.poll() is not None:
+                world_rc = world.popen.returncode
+                if world_rc != 0:
                     status = 1
-                    reasons.append(", ".join(f"{p.name} exited with status {p.popen.returncode}" for p in dead))
-                    break
-                time.sleep(0.05)
-            progress.update(fleet_s())
-            progress.close()
-            sub.undeclare()
+                    reasons.append(f"the world exited with status {world_rc}")
+                    _report_death(world, "without physics and the fleet clock the fleet stops")
+                break
+            # An agent exits 0 once it has answered the last tick, possibly just before the world
+            # does; only a non-zero exit (a crash, a refused start) is a death.
+            dead = [p for p in procs if p is not world and not p.expected_exit and p.name not in reported
+                    and p.popen.poll() not in (None, 0)]
+            for p in dead:
+                reported.add(p.name)
+                deaths.append({"process": p.name, "status": p.popen.returncode, "fleet_time_s": fleet_s()})
+                if lockstep or p.name == "router":
+                    _report_death(p, "the fleet stops")
+                else:
+                    _report_death(p, _carry_on(p.name))
+            if dead and (lockstep or any(p.name == "router" for p in dead)):
+                status = 1
+                reasons.append(", ".join(f"{p.name} exited with status {p.popen.returncode}" for p in dead))
+                break
+            time.sleep(0.05)
+        progress.update(fleet_s())
+        progress.close()
+        sub.undeclare()
+        _sample_rss(procs)
+        for p in procs:
+            p.ready_at = seen.get(p.token or "")
         # Agents first (they emit their final events), the recorder last so it records them.
         _terminate([p for p in procs if p.name not in ("recorder", "router")])
         _terminate([p for p in procs if p.name == "recorder"], timeout_s=20.0)
         _terminate([p for p in procs if p.name == "router"])
     finally:
+        stack.close()
         for s, h in old.items():
             signal.signal(s, h)
         _terminate(procs, timeout_s=5.0)
@@ -385,7 +473,8 @@ def launch(cfg: LaunchConfig) -> int:
     if bad_logs:
         print(f"formflight: logs not written in {logs}: " + "; ".join(f"{k}: {v}" for k, v in bad_logs.items())
               + " (their last lines are shown above when a process died)", file=sys.stderr)
-    status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary)
+    status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary,
+                             _process_figures(procs, t_launch, t_first_tick))
     if cfg.foxglove and status == 0 and (out / "run.mcap").exists():
         from formflight.tools.export import export_foxglove
 
@@ -411,7 +500,7 @@ def _carry_on(name: str) -> str:
 
 
 def _finish_summary(out: Path, scen: Scenario, status: int, reasons: list[str], deaths: list[dict[str, Any]],
-                    bad_logs: dict[str, str], print_lines: bool = True) -> int:
+                    bad_logs: dict[str, str], print_lines: bool = True, extra: dict[str, Any] | None = None) -> int:
     """Compute summary.json from the MCAP and write it atomically, saying whether the run is complete."""
     summ: dict[str, Any] = {}
     if (out / "run.mcap").exists():
@@ -427,6 +516,7 @@ def _finish_summary(out: Path, scen: Scenario, status: int, reasons: list[str], 
         reasons.append("no run.mcap")
     if status == 0 and "real_time_factor" not in summ:
         reasons.append("the world's run_end is not in the record")
+    summ.update(extra or {})
     summ.update({"complete": not reasons, "reason": "; ".join(reasons) if reasons else None,
                  "process_deaths": deaths, "exit_status": status})
     if bad_logs:

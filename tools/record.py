@@ -87,6 +87,7 @@ class _BoundedQueue:
         self._items: collections.deque[tuple[str, bytes, int]] = collections.deque()
         self._bytes = 0
         self.peak_bytes = 0
+        self.peak_items = 0
         self.dropped: dict[str, BoundedCounter] = {"oversize": BoundedCounter(64), "queue_full": BoundedCounter(64)}
         self._cv = threading.Condition()
 
@@ -102,6 +103,7 @@ class _BoundedQueue:
             self._items.append((key, payload, recv_ns))
             self._bytes += len(payload)
             self.peak_bytes = max(self.peak_bytes, self._bytes)
+            self.peak_items = max(self.peak_items, len(self._items))
             self._cv.notify()
             return True
 
@@ -268,6 +270,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                 events = EventSink(session, Keys(config.fleet), "recorder", log)
                 sub = session.declare_subscriber(Keys(config.fleet).all, _on_sample)
                 token = declare_alive(session, config.fleet, "recorder")
+                t_start = time.monotonic()
                 try:
                     # A writer that died (disk full, ...) ends the run rather than queueing forever.
                     while not stop.wait(0.1) and thread.is_alive():
@@ -279,7 +282,9 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                         # The last word, recorded in the file itself: what was written and what was not.
                         events.emit(sink.last_t_ns, "recorder_end", written=sink.count, dropped=q.report(),
                                     dropped_total=q.total_dropped, queue_peak_bytes=q.peak_bytes,
-                                    queue_max_bytes=q.max_bytes)
+                                    queue_max_bytes=q.max_bytes, queue_peak_items=q.peak_items,
+                                    queue_max_items=q.max_items, wall_s=time.monotonic() - t_start,
+                                    messages_per_s=sink.count / max(1e-9, time.monotonic() - t_start))
                         time.sleep(0.2)  # let it come back through the subscriber
                 finally:
                     token.undeclare()

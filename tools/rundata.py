@@ -57,6 +57,7 @@ class RunData:
         self.truth_q: dict[int, np.ndarray] = {}
         self.plans: dict[int, list[tuple[int, PiecewisePolynomial]]] = defaultdict(list)
         self.plan_bytes: dict[int, list[int]] = defaultdict(list)
+        self.plan_bytes_t: dict[int, list[int]] = defaultdict(list)  # each plan_bytes entry's send stamp (ns)
         self.events: list[dict[str, Any]] = []
         self.untrusted_events: dict[str, int] = defaultdict(int)  # {topic: count} not counted (see trusted_event)
         self.status: dict[int, list[dict[str, Any]]] = defaultdict(list)
@@ -76,6 +77,7 @@ class RunData:
                 continue
             self.plans[i].append((plan.t_ns, plan.to_polynomial()))
             self.plan_bytes[i].append(len(payload))
+            self.plan_bytes_t[i].append(plan.t_ns)
         for i in self.plans:
             self.plans[i].sort(key=lambda r: r[0])
         for topic, _t, d in load_msgpack(self.path, "**/event/**"):

@@ -53,12 +53,21 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
         if run.plan_bytes.get(i):
             b = np.asarray(run.plan_bytes[i])
             entry["plan_bytes"] = {"median": float(np.median(b)), "max": int(b.max()), "count": int(b.size)}
+            # What the robot puts on the inter-robot radio (plan/<i>, broadcast once whoever hears it),
+            # per fleet second: the paper's XBee budget is 57.6 kbps (issue 11).
+            entry["radio_kbps"] = float(b.sum()) * 8e-3 / scen.duration_s
+            sec = np.asarray(run.plan_bytes_t[i], dtype=np.int64) // _NS
+            entry["radio_kbps_peak_1s"] = float(np.bincount(sec - sec.min(), weights=b).max()) * 8e-3
         for ev in run.events:
             if ev.get("kind") == "agent_end" and ev.get("source") == f"agent/{i}":
                 us = np.asarray(ev.get("details", {}).get("solve_us", []), dtype=float)
                 if us.size:
                     entry["solve_us"] = {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
                                          "n": int(us.size)}
+                cpu_us = np.asarray(ev.get("details", {}).get("solve_cpu_us", []), dtype=float)
+                if cpu_us.size:  # the same solves in CPU time: preemption on a loaded host excluded
+                    entry["solve_cpu_us"] = {"p50": float(np.percentile(cpu_us, 50)),
+                                             "p99": float(np.percentile(cpu_us, 99)), "n": int(cpu_us.size)}
                 entry["dropped_messages"] = ev.get("details", {}).get("dropped", {})
                 if "cpu_s" in ev.get("details", {}):
                     entry["agent_cpu_s"] = ev["details"]["cpu_s"]
@@ -82,6 +91,13 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
             out["real_time_factor"] = d.get("rtf")
             out["world_dropped_messages"] = d.get("dropped", {})
             out["silent_ticks"] = d.get("silent_ticks", {})
+            if "step_cpu_s" in d:  # the world's own costs (issue 11, item 4)
+                out["world"] = {k: d.get(k) for k in ("vehicles", "steps", "step_cpu_s", "publish_cpu_s", "cpu_s",
+                                                      "step_us_per_vehicle")}
+        elif ev.get("kind") == "recorder_end" and ev.get("source") == "recorder":
+            d = ev.get("details", {})
+            out["recorder"] = {k: d.get(k) for k in ("written", "dropped_total", "queue_peak_items", "queue_peak_bytes",
+                                                     "queue_max_items", "messages_per_s", "wall_s")}
     for ev in run.events:
         if ev.get("kind") == "netem_end":
             links = ev.get("details", {}).get("links", [])
@@ -90,6 +106,9 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                 "delivered_ratio": lk["delivered"] / lk["sent"] if lk["sent"] else None,
                 "dropped": {k[8:]: v for k, v in lk.items() if k.startswith("dropped_")},
                 "delay_mean_ms": lk.get("delay_mean_ms")} for lk in links}
+            tot = ev.get("details", {}).get("totals", {})
+            out["netem_totals"] = {"links": len(links), "sent": tot.get("sent"), "delivered": tot.get("delivered"),
+                                   "deliveries_per_fleet_s": (tot.get("delivered") or 0) / scen.duration_s}
     out["events"] = {k: n for k, n in _count_kinds(run.events).items()}
     out["untrusted_events"] = dict(run.untrusted_events)
     out["collisions"] = [ev.get("details", {}).get("robots") for ev in run.events if ev.get("kind") == "collision"]

@@ -228,6 +228,10 @@ class _World:
         self.events.emit(0, "run_start", clock=s.fleet.clock, ticks=n_ticks, epoch_ns=epoch_ns, scenario=s.to_dict(),
                          plant=self.core.describe())
         wall0 = time.perf_counter()
+        # The world's own figures at scale (issue 11, item 4): CPU of the physics + firmware steps and of
+        # publishing the clock, states and truths (main thread, time.thread_time: waiting costs nothing).
+        step_cpu = publish_cpu = 0.0
+        cpu0 = time.process_time()
         for tick in range(n_ticks + 1):
             if self.stop.is_set():
                 self.events.emit(self.core.t_ns, "run_stopped", tick=tick, dropped=dict(self.rejects.counts),
@@ -240,18 +244,25 @@ class _World:
                 if lag > 0:
                     time.sleep(lag)
             self._handle(t_ns)
+            c0 = time.thread_time()
             self.publish(tick, t_ns, epoch_ns)
+            publish_cpu += time.thread_time() - c0
             if tick == n_ticks:
                 break
             if lockstep:
                 self.wait_answers(t_ns)
+            c0 = time.thread_time()
             self.step_tick()
+            c1 = time.thread_time()
             self._contacts(self.core.t_ns)
+            step_cpu += c1 - c0
         wall = time.perf_counter() - wall0
         self.events.emit(self.core.t_ns, "run_end", wall_s=wall, rtf=s.duration_s / max(wall, 1e-9),
                          dropped=dict(self.rejects.counts), refused=dict(self.rejects.reasons),
                          silent_ticks={i: self.barrier.silent_ticks[n] for i, n in self.agent_names.items()},
-                         vehicle_links=self.links.stats())
+                         vehicle_links=self.links.stats(), vehicles=len(self.ids), steps=n_ticks * self.steps_per_tick,
+                         step_cpu_s=step_cpu, publish_cpu_s=publish_cpu, cpu_s=time.process_time() - cpu0,
+                         step_us_per_vehicle=step_cpu * 1e6 / max(1, n_ticks * self.steps_per_tick * len(self.ids)))
         self.log.info("run end: %.1f s fleet time in %.2f s wall (RTF %.2f)", s.duration_s, wall,
                       s.duration_s / max(wall, 1e-9))
         time.sleep(0.2)  # let the last messages leave before the session closes
@@ -267,10 +278,14 @@ def cli(argv: Sequence[str] | None = None) -> int:
     add_process_args(ap)
     ap.add_argument("--require", action="append", default=[], metavar="NAME",
                     help="also wait for this process's liveliness token (e.g. recorder, netem)")
+    ap.add_argument("--ready-timeout-s", type=float, default=None,
+                    help="how long to wait for every process to be ready (default 60 s + 1 s per robot: "
+                         "64 Python processes start in about a minute on 2 cores)")
     a = ap.parse_args(argv)
     scen = scenario_from_args("formflight world", a)
+    ready = a.ready_timeout_s if a.ready_timeout_s is not None else 60.0 + len(scen.robot)
     return main(WorldProcessConfig(scenario=scen, endpoints=endpoints_from_args(a), require=tuple(a.require),
-                                   log_level=a.log_level))
+                                   ready_timeout_s=ready, log_level=a.log_level))
 
 
 if __name__ == "__main__":
