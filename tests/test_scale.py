@@ -1,0 +1,81 @@
+"""Fleets at scale (issue 11), through the real processes, lockstep, the lab plant: 16 robots in a grid, each
+follower hearing its 3 nearest (``formflight scenario grid --robots 16 --neighbours 3``), fly a short course to
+the end of the run; 64 (slow-marked) the same. Every figure is read back from the run's MCAP (shape error from
+truth, the world's, recorder's and agents' end events) and its summary.json (start-up, RSS)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from formflight.tools.metrics import formation_shape, pair_shape_error
+from formflight.tools.rundata import load_run
+from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
+from formflight.wire.scenario import load_scenario
+
+_NS = 1_000_000_000
+# A short run: takeoff at 0.2 s (1.5 s), goto 0.5 s, the paper's course in 5 s from 2.5 s, the run ends at its end.
+_SHORT = ["schedule.takeoff_at_s=0.2", "schedule.takeoff_s=1.5", "schedule.goto_s=0.5", "leader.start_s=2.5",
+          "fleet.duration_s=7.5"]
+
+
+def _fly(children, tmp_path, n: int, timeout_s: float):
+    scen_file = tmp_path / f"grid{n}.toml"
+    scen_file.write_text(scenario_toml(ScenarioSpec("grid", n, neighbours=3, duration_s=5.0)))
+    out = tmp_path / "run"
+    args = ["-m", "formflight", "up", str(scen_file), "--out", str(out), "--no-progress", "--log-level", "WARNING"]
+    for o in _SHORT:
+        args += ["--set", o]
+    p = children.start(args, log=tmp_path / "up.log")
+    rc = p.wait(timeout=timeout_s)
+    assert rc == 0, (tmp_path / "up.log").read_text()[-6000:]
+    scen = load_scenario(scen_file, _SHORT)
+    return scen, load_run(out), json.loads((out / "summary.json").read_text())
+
+
+def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
+    n = len(scen.robot)
+    assert summ["complete"] and not summ["collisions"], summ.get("reason")
+    assert not any(summ["silent_ticks"].values()), summ["silent_ticks"]  # every agent answered every tick
+    ends = [e for e in run.events if e["kind"] == "agent_end"]
+    assert len(ends) == n and all(e["details"]["ticks"] == int(scen.duration_ns // 10_000_000) + 1 for e in ends)
+    rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
+    assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
+    # Every follower holds its place against the robots it hears, in the track window less its first 1.5 s.
+    t0 = int((scen.leader.start_s + 1.5) * _NS)
+    t1 = int(scen.track_end_s * _NS)
+    shape = formation_shape(scen)
+    worst = {}
+    for i, js in scen.formation.graph.items():
+        for j in js:
+            _, e, _ = pair_shape_error(run, shape, int(i), int(j), t0, t1)
+            assert len(e) > 50
+            worst[f"{j}-{i}"] = float(np.sqrt(np.mean(e**2)))
+    w = max(worst, key=worst.get)
+    figures = {"shape_rms_max_cm": worst[w] * 100, "startup_s": summ["startup_s"],
+               "rss_per_agent_mb": summ["rss_per_agent_mb"]["median"], "rtf": summ["real_time_factor"],
+               "world_us_per_vehicle_step": summ["world"]["step_us_per_vehicle"]}
+    print(f"{n} robots: shape error RMS worst {worst[w] * 100:.2f} cm (pair {w}); {figures}", file=sys.stderr)
+    assert worst[w] < shape_bound_m, (w, worst[w])
+    # The launcher saw every process ready and measured it.
+    procs = summ["processes"]
+    assert all(procs[f"agent{r.id}"]["startup_s"] is not None and procs[f"agent{r.id}"]["rss_peak_mb"] > 10
+               for r in scen.robot)
+    return figures
+
+
+@pytest.mark.timeout(180)
+def test_sixteen_robots_fly_a_grid_to_the_end(children, tmp_path):
+    scen, run, summ = _fly(children, tmp_path, 16, timeout_s=150)
+    # Measured (lockstep, lab plant): worst graph edge RMS 1.55 cm (pair 11-16); bound 1.5x.
+    _check_fleet(scen, run, summ, shape_bound_m=0.023)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_sixty_four_robots_fly_a_grid_to_the_end(children, tmp_path):
+    scen, run, summ = _fly(children, tmp_path, 64, timeout_s=1400)
+    _check_fleet(scen, run, summ, shape_bound_m=0.02)
