@@ -248,7 +248,9 @@ def _fast(kind: str, data: bytes) -> Any:
 
 
 def _finite(*vs: tuple[float, ...]) -> bool:
-    return all(math.isfinite(x) for v in vs for x in v)
+    # One C-level sum per vector: NaN and Inf survive a sum. A sum that overflows says False for finite
+    # values, which only sends the payload to the reader (which takes it): the verdict never changes.
+    return math.isfinite(sum(map(sum, vs)))
 
 
 def _unit(q: tuple[float, ...]) -> tuple[float, ...] | None:
