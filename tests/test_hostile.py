@@ -239,7 +239,15 @@ def _receivers(suffix: str) -> list[str]:
     if k == "state":
         return [f"agent/{pk.sender}"]
     if k == "cmd" or (k == "ack" and pk.source.startswith("agent/")):
-        return ["world", "netem"]
+        # Traffic follows the graph (issue 11): the world takes its vehicles' cmd/<j> and its virtual
+        # leaders' ack/agent/<j> by name, netem both of the robots somebody hears.
+        scen = load_scenario(FORMATION, list(HOSTILE_SETS))
+        j = pk.sender if k == "cmd" else int(pk.source.split("/", 1)[1])
+        r = next((r for r in scen.robot if r.id == j), None)
+        if r is None:
+            return []
+        heard = {i for js in scen.listening().values() for i in js}
+        return ([] if r.has_vehicle != (k == "cmd") else ["world"]) + (["netem"] if j in heard else [])
     if k == "plan" or k == "netem/config":
         return ["netem"]
     if k == "rx":  # the leader listens to no plan

@@ -63,7 +63,13 @@ class RunData:
         self.status: dict[int, list[dict[str, Any]]] = defaultdict(list)
         truth = defaultdict(list)
         for topic, _t, d in load_msgpack(self.path, "**/truth/*"):
-            truth[int(topic.rsplit("/", 1)[1])].append((d["t_ns"], d["p"], d["q"]))
+            try:  # a truth that is not one (a hostile publisher's, recorded like everything) is not read
+                row = (int(d["t_ns"]), [float(x) for x in d["p"]], [float(x) for x in d["q"]])
+                i = int(topic.rsplit("/", 1)[1])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if len(row[1]) == 3 and len(row[2]) == 4:
+                truth[i].append(row)
         for i, rows in truth.items():
             rows.sort(key=lambda r: r[0])
             self.truth_t[i] = np.array([r[0] for r in rows], dtype=np.int64)

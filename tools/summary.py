@@ -57,7 +57,8 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
             # per fleet second: the paper's XBee budget is 57.6 kbps (issue 11).
             entry["radio_kbps"] = float(b.sum()) * 8e-3 / scen.duration_s
             sec = np.asarray(run.plan_bytes_t[i], dtype=np.int64) // _NS
-            entry["radio_kbps_peak_1s"] = float(np.bincount(sec - sec.min(), weights=b).max()) * 8e-3
+            _, which = np.unique(sec, return_inverse=True)  # (stamps may be anything a hostile sender chose)
+            entry["radio_kbps_peak_1s"] = float(np.bincount(which, weights=b).max()) * 8e-3
         for ev in run.events:
             if ev.get("kind") == "agent_end" and ev.get("source") == f"agent/{i}":
                 us = np.asarray(ev.get("details", {}).get("solve_us", []), dtype=float)
