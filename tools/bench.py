@@ -516,7 +516,9 @@ def scale_plot(res: dict[str, dict[str, Any]], path: Path) -> Path:
 
 def scale_main(argv: Sequence[str]) -> int:
     """``formflight bench scale``."""
-    ap = argparse.ArgumentParser(prog="formflight bench scale", description=bench_scale.__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="formflight bench scale",
+                                 description="the fleet at N robots (grid, k nearest heard, lockstep, the lab "
+                                             "plant), one N after another; docs/performance.md")
     ap.add_argument("--robots", default="1,4,16,64", help="the fleet sizes, comma separated (default 1,4,16,64)")
     ap.add_argument("--neighbours", type=int, default=3, help="k: each follower hears its k nearest (default 3)")
     ap.add_argument("--duration-s", type=float, default=8.0, help="the leader's course (s, default 8)")
