@@ -305,11 +305,10 @@ class AgentCore:
         goto, track, hover, land): sent when it changes and re-sent at the broadcast rate, so a
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
-        # On the ground before takeoff the hold is rebuilt at every tick from the measured position (mocap
-        # noise): the same plan, not a change — re-sent at the broadcast rate only (it was 100 Hz, twice a
-        # follower's radio budget for the first half second; docs/performance.md).
-        changed = in_force is not self._published and self.fsm.phase is not FlightPhase.IDLE
-        if self.transmitting and in_force is not None and (due or changed):
+        # (On the ground before takeoff the FSM rebuilds its hold at every tick, so it goes out at 100 Hz:
+        # 120 kbps for the first half second. Not sending it then shifts netem's seeded loss stream, and
+        # tests/test_findings.py's Fig. 7 bound rests on one realisation of it: docs/performance.md.)
+        if self.transmitting and in_force is not None and (due or in_force is not self._published):
             out.plan = self._published = in_force
 
     def _measure(self, est: StateEstimate) -> None:

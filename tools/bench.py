@@ -441,6 +441,8 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
         "radio_kbps_peak_1s_follower_max": max(vals(fol, "radio_kbps_peak_1s"), default=None),
         "radio_kbps_peak_1s_leader": max(vals(lead, "radio_kbps_peak_1s"), default=None),
         "radio_kbps_mean_follower": mean(vals(fol, "radio_kbps")),
+        "radio_kbps_track_follower_max": max(vals(fol, "radio_kbps_track"), default=None),
+        "radio_kbps_track_leader": max(vals(lead, "radio_kbps_track"), default=None),
         "qp_p99_us_max": max(qp, default=None), "qp_p99_us_median": float(np.median(qp)) if qp else None,
         "qp_cpu_p99_us_max": max(qp_cpu, default=None),
         "qp_cpu_p99_us_median": float(np.median(qp_cpu)) if qp_cpu else None,

@@ -59,6 +59,9 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
             sec = np.asarray(run.plan_bytes_t[i], dtype=np.int64) // _NS
             _, which = np.unique(sec, return_inverse=True)  # (stamps may be anything a hostile sender chose)
             entry["radio_kbps_peak_1s"] = float(np.bincount(which, weights=b).max()) * 8e-3
+            sent = np.asarray(run.plan_bytes_t[i], dtype=np.int64)
+            in_track = (sent >= t0) & (sent < t1)
+            entry["radio_kbps_track"] = float(b[in_track].sum()) * 8e-3 / max(1e-9, (t1 - t0) / _NS)
         for ev in run.events:
             if ev.get("kind") == "agent_end" and ev.get("source") == f"agent/{i}":
                 us = np.asarray(ev.get("details", {}).get("solve_us", []), dtype=float)
