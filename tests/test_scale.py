@@ -80,3 +80,14 @@ def test_sixty_four_robots_fly_a_grid_to_the_end(children, tmp_path):
     scen, run, summ = _fly(children, tmp_path, 64, timeout_s=1400)
     # Measured (lockstep, lab plant): worst graph edge RMS 2.58 cm (pair 39-48); bound 1.5x. ~4 min on 2 cores.
     _check_fleet(scen, run, summ, shape_bound_m=0.039)
+
+
+def test_the_progress_line_names_who_is_not_ready():
+    from formflight.tools.launch import _names
+
+    waiting = [f"agent{i}" for i in range(2, 66)] + ["netem"]
+    line = _names(waiting)
+    assert line.startswith("agent2, agent3, ") and line.endswith(" more)") and len(line) <= 75
+    shown = line.split(" (+")[0].split(", ")
+    assert int(line.rsplit("+", 1)[1].split()[0]) == len(waiting) - len(shown)  # the count of those left out
+    assert _names(["world", "recorder"]) == "world, recorder"
