@@ -179,7 +179,8 @@ def _check_sender(name: str, msg_id: int, expect_id: int | None) -> None:
 
 
 def _vec(a: np.ndarray) -> list[float]:
-    return [float(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+    # tolist(): the same Python floats as float(x) per element, in one C call (the world encodes 2N a tick)
+    return np.asarray(a, dtype=float).reshape(-1).tolist()
 
 
 def _frozen_array(a, shape: tuple[int, ...] | None = None) -> np.ndarray:
