@@ -36,7 +36,7 @@ from formflight.agent.se3 import (
 )
 from formflight.agent.separation import SeparationConfig, SeparationInfeasible, obstacles_from
 from formflight.wire.config import ScenarioError
-from formflight.wire.formation_change import FormationChange
+from formflight.wire.formation_change import FormationChange, ShapeSchedule
 from formflight.wire.geometry import quat_to_rot, wrap_angle, yaw_of
 from formflight.wire.poly import PiecewisePolynomial
 from formflight.wire.scenario import Scenario
@@ -149,6 +149,7 @@ class AgentCore:
             track_start_ns=self.track_start_ns, track_end_ns=self.track_end_ns,
             hover_s=sch.hover_s, land_s=sch.land_s))
         self.solve_s: list[float] = []
+        self.solve_cpu_s: list[float] = []  # the follower's QPs in CPU time (a loaded host preempts the wall clock)
         self.plan_seq = 0
         self.last_plan: PiecewisePolynomial | None = None  # the plan this robot tracks (and broadcasts)
         self.transmitting = True
@@ -186,8 +187,8 @@ class AgentCore:
                 self.rebroadcast_ns = self.replan_ns  # a follower's plan goes out at every replan
                 assert self.schedule is not None
                 self.nominal_row = self.schedule.row(robot_id, 0)
-                self.listens_to = [j for j in s.robot_ids if j != robot_id] if self.separation else sorted(
-                    self.schedule.hears(robot_id))
+                # the robots it hears, and those it keeps clear of (Scenario.listening: flat in N)
+                self.listens_to = list(s.listening()[robot_id])
                 self.neighbours = NeighbourTable(robot_id, self.nominal_row, f.failure_timeout_s,
                                                  others=self.listens_to)
         self._changes_marked: set[tuple[int, str]] = set()  # (change, "start" | "end") events emitted
@@ -221,7 +222,9 @@ class AgentCore:
             if sender not in (0, self.s.leader_id):  # the ACL enforces it in the secure profile; this says so
                 raise ScenarioError(f"formation/change from robot {sender}: only the leader ({self.s.leader_id}) "
                                     "or an operator (0) may change the formation")
-            self.schedule = self.schedule.with_change(change, int(t_ns))
+            new = self.schedule.with_change(change, int(t_ns))
+            self._check_subscribed(new)
+            self.schedule = new
         except ScenarioError as e:
             self._pending_events.append(("formation_change_refused", {"reason": str(e)[:300], "from": int(sender),
                                                                       "t_s": float(change.t_s)}))
@@ -231,6 +234,23 @@ class AgentCore:
             "transition_s": float(change.transition_s),
             "shape": {str(k): [float(x) for x in v] for k, v in change.shape.items()}}))
         return True
+
+    def _check_subscribed(self, sched: ShapeSchedule) -> None:
+        """A run-time change may not need a plan some follower does not take: subscriptions follow the
+        scenario's schedule and are fixed at start (Scenario.listening). Every robot checks every robot,
+        so all accept or all refuse."""
+        f, listening = self.s.formation, self.s.listening()
+        assert f is not None
+        for r in self.s.robot:
+            if r.role != "follower":
+                continue
+            need = sched.hears(r.id) | (sched.near(r.id, max(f.separation_range_m, self.s.min_separation_m))
+                                        if f.separation else set())
+            missing = sorted(need - set(listening[r.id]))
+            if missing:
+                raise ScenarioError(f"formation/change: robot {r.id} would need the plans of {missing}, which it does "
+                                    "not take (put a change of graph or of neighbours in the scenario's "
+                                    "formation.change)")
 
     # -------------------------------------------------------------------------------- one tick
     def tick(self, t_ns: int, est: StateEstimate | None) -> TickOutput:
@@ -285,6 +305,9 @@ class AgentCore:
         goto, track, hover, land): sent when it changes and re-sent at the broadcast rate, so a
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
+        # (On the ground before takeoff the FSM rebuilds its hold at every tick, so it goes out at 100 Hz:
+        # 120 kbps for the first half second. Not sending it then shifts netem's seeded loss stream, and
+        # tests/test_findings.py's Fig. 7 bound rests on one realisation of it: docs/performance.md.)
         if self.transmitting and in_force is not None and (due or in_force is not self._published):
             out.plan = self._published = in_force
 
@@ -429,6 +452,7 @@ class AgentCore:
             if h.last_separation == "constrained":
                 self.separation_counts["constrained"] += 1
         self.solve_s.append(h.last_solve_s)
+        self.solve_cpu_s.append(h.last_solve_cpu_s)
         return plan
 
     def _park(self, t_ns: int, out: TickOutput) -> None:
@@ -451,9 +475,8 @@ class AgentCore:
             st["weights"] = dict(self.neighbours.weights)
             st["ages"] = {j: min(a, 1e6) for j, a in self.neighbours.ages(t_ns).items()}
         if self.solve_s:
-            us = np.asarray(self.solve_s) * 1e6
-            st["figures"] = {"solve_us_p50": float(np.percentile(us, 50)), "solve_us_p99": float(np.percentile(us, 99)),
-                             "solves": float(len(us))}
+            p50, p99 = np.percentile(np.asarray(self.solve_s) * 1e6, (50, 99)).tolist()
+            st["figures"] = {"solve_us_p50": p50, "solve_us_p99": p99, "solves": float(len(self.solve_s))}
         if self.separation is not None and not self.is_leader:
             st["figures"].update({f"separation_{k}": float(v) for k, v in self.separation_counts.items()})
         return st
@@ -464,7 +487,7 @@ class AgentCore:
     def end_figures(self) -> dict[str, Any]:
         """What the shell adds to its ``agent_end`` event: the separation counts and the solve times of
         the replans whose separation rows were active (µs)."""
-        return {"separation": dict(self.separation_counts),
+        return {"separation": dict(self.separation_counts), "solve_cpu_us": [x * 1e6 for x in self.solve_cpu_s[-2000:]],
                 "constrained_solve_us": [x * 1e6 for x in self.constrained_solve_s[-2000:]]}
 
     @property

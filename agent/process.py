@@ -55,12 +55,15 @@ from formflight.shell.runtime import (
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.formation_change import FormationChange
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, FormationChangeRequest, Plan, State, Status
+from formflight.wire.messages import Clock, Command, CommandMarker, FormationChangeRequest, Plan, State, Status
 from formflight.wire.scenario import Scenario
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 
 __all__ = ["AgentProcessConfig", "main", "cli"]
+
+# A neighbour's cmd/<j> is only its done marker here: read as one (same checks, no setpoint arrays).
+_MARKERS = {"cmd": CommandMarker}
 
 
 def session_id(s: Scenario, robot_id: int) -> int:
@@ -90,16 +93,24 @@ class _Agent:
         self.core = AgentCore(s, self.id)
         self.events = EventSink(session, self.keys, f"agent/{self.id}", log)
         self.rejects = Rejects(self.events, log)
-        self.inbox = Inbox()
         self.lockstep = s.fleet.clock == "lockstep"
+        # A robot with a vehicle acts on its state: the clock before it and plans before their senders'
+        # done markers are read when the state or a marker wakes the loop (shell.runtime.Inbox).
+        self.inbox = Inbox(quiet={"clock", "plan", "rx"} if self.core.has_vehicle else {"plan", "rx"})
         listen = s.formation.listen if s.formation is not None else "auto"
         self.via_netem = (listen == "netem") or (listen == "auto" and s.netem is not None)
-        subs = [self.keys.clock, self.keys.state(self.id), self.keys.formation_change]
-        if not self.core.is_leader:
-            if self.via_netem:
-                subs += [self.keys.rx_plan(self.id, "*"), self.keys.ack("netem")]
-            else:  # a neighbour's done marker (its command, or a virtual leader's ack) follows its plan
-                subs += [self.keys.plan("*"), self.keys.cmd("*"), self.keys.ack("agent/*")]
+        # Traffic that follows the graph (issue 11): exactly the keys of the robots this one hears at some
+        # time of the formation's schedule, and nothing whose rate grows with the fleet.
+        self.hears = s.listening()[self.id]
+        has_vehicle = {r.id: r.has_vehicle for r in s.robot}
+        subs = [self.keys.clock, self.keys.formation_change] + ([self.keys.state(self.id)] if self.core.has_vehicle
+                                                                 else [])
+        if self.via_netem:
+            subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
+                                                                            else [])
+        else:  # a neighbour's done marker (its command, or a virtual leader's ack) follows its plan
+            for j in self.hears:
+                subs += [self.keys.plan(j), self.keys.cmd(j) if has_vehicle[j] else self.keys.ack(f"agent/{j}")]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in subs]
         self.pub_plan = session.declare_publisher(self.keys.plan(self.id), congestion_control=_BLOCK)
         self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id), congestion_control=_BLOCK)
@@ -107,11 +118,10 @@ class _Agent:
         self.pub_status = session.declare_publisher(self.keys.status(self.id), congestion_control=_BLOCK)
         self.liveliness = Liveliness()
         self.watch = watch_alive(session, s.fleet.name, self.liveliness.on_change)
-        neighbours = [] if self.core.is_leader else sorted(self.core.listens_to)
         # Inputs of tick t are complete when netem's ack for t is in (via netem), or every live
         # neighbour's done marker for the tick before (listening directly).
-        self.inputs = TickBarrier(["netem"] if self.via_netem else [agent_name(j) for j in neighbours],
-                                  self.liveliness)
+        members = (["netem"] if self.hears else []) if self.via_netem else [agent_name(j) for j in self.hears]
+        self.inputs = TickBarrier(members, self.liveliness)
         self.inputs_lag_ns = 0 if self.via_netem else self.core.tick_ns
         self.now_ns = 0
         self.session_id = session_id(s, self.id)
@@ -126,6 +136,7 @@ class _Agent:
         self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
         self.ticks_run = 0
+        self.cpu0: tuple[float, float, int] | None = None
         self.epoch_ns = 0
         self.clock_ns = 0  # the latest fleet time the world announced
         self.offsets_ms: list[float] = []
@@ -139,7 +150,8 @@ class _Agent:
         ref = max(self.clock.t_ns, self.now_ns, 0)
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
-        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns)
+        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns,
+                     types=_MARKERS)
         if msg is None:
             return
         pk = parse_key(rec.key)
@@ -162,7 +174,7 @@ class _Agent:
         elif isinstance(msg, Plan):
             if msg.id != self.id:
                 self.gate.hold((rec.key, msg), msg.t_ns, msg.id)
-        elif isinstance(msg, Command):
+        elif isinstance(msg, CommandMarker):
             v = self.markers.offer(msg.id, msg.session, msg.seq, msg.t_ns, ref + self.tolerance_ns, ref)
             if not v:
                 self.rejects.refuse(self.now_ns, rec.key, v)
@@ -262,6 +274,8 @@ class _Agent:
                                      f" (never alive: {', '.join(to.never_alive)})" if to.never_alive else "")
             waiting_since = None
             est = self.states.take(t_ns)
+            if not self.ticks_run:  # the flight's CPU is counted from the first tick (start-up apart)
+                self.cpu0 = (time.process_time(), time.thread_time(), t_ns)
             self._run_tick(t_ns, est)
             self.ticks_run += 1
             if t_ns >= end_ns:
@@ -271,11 +285,22 @@ class _Agent:
         self.events.emit(self.now_ns, "agent_end", solve_us=us[-2000:], dropped=dict(self.rejects.counts),
                          refused=dict(self.rejects.reasons), plans_refused=self.guard.counts(),
                          phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
-                         cpu_s=time.process_time(), ticks=self.ticks_run, **self.core.end_figures(),
+                         cpu_s=time.process_time(), ticks=self.ticks_run, **self._flight_cpu(),
+                         **self.core.end_figures(),
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
         time.sleep(0.2)
         return 0
+
+
+    def _flight_cpu(self) -> dict[str, float]:
+        """CPU from the first tick to the last: the whole process (Zenoh's threads too) and the main
+        thread, and the fleet time it covered — the per-robot cost of issue 11 (core-s per fleet s)."""
+        if self.cpu0 is None:
+            return {}
+        cpu, main, t0 = self.cpu0
+        return {"cpu_flight_s": time.process_time() - cpu, "cpu_main_s": time.thread_time() - main,
+                "flight_fleet_s": (self.now_ns - t0) * 1e-9}
 
 
 def main(cfg: AgentProcessConfig) -> int:

@@ -57,12 +57,19 @@ class RunData:
         self.truth_q: dict[int, np.ndarray] = {}
         self.plans: dict[int, list[tuple[int, PiecewisePolynomial]]] = defaultdict(list)
         self.plan_bytes: dict[int, list[int]] = defaultdict(list)
+        self.plan_bytes_t: dict[int, list[int]] = defaultdict(list)  # each plan_bytes entry's send stamp (ns)
         self.events: list[dict[str, Any]] = []
         self.untrusted_events: dict[str, int] = defaultdict(int)  # {topic: count} not counted (see trusted_event)
         self.status: dict[int, list[dict[str, Any]]] = defaultdict(list)
         truth = defaultdict(list)
         for topic, _t, d in load_msgpack(self.path, "**/truth/*"):
-            truth[int(topic.rsplit("/", 1)[1])].append((d["t_ns"], d["p"], d["q"]))
+            try:  # a truth that is not one (a hostile publisher's, recorded like everything) is not read
+                row = (int(d["t_ns"]), [float(x) for x in d["p"]], [float(x) for x in d["q"]])
+                i = int(topic.rsplit("/", 1)[1])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if len(row[1]) == 3 and len(row[2]) == 4:
+                truth[i].append(row)
         for i, rows in truth.items():
             rows.sort(key=lambda r: r[0])
             self.truth_t[i] = np.array([r[0] for r in rows], dtype=np.int64)
@@ -76,6 +83,7 @@ class RunData:
                 continue
             self.plans[i].append((plan.t_ns, plan.to_polynomial()))
             self.plan_bytes[i].append(len(payload))
+            self.plan_bytes_t[i].append(plan.t_ns)
         for i in self.plans:
             self.plans[i].sort(key=lambda r: r[0])
         for topic, _t, d in load_msgpack(self.path, "**/event/**"):

@@ -278,6 +278,29 @@ class ShapeSchedule:
         mats = [self.confidence] + [ph.new_c for ph in self.phases]
         return {j for n, j in enumerate(self.ids) if j != i and any(m[k, n] > 0 for m in mats)}
 
+    def near(self, i: int, radius_m: float) -> set[int]:
+        """Every robot whose slot comes within ``radius_m`` of i's at some time of the schedule: in a
+        shape, or on the way between two (the blend moves s_ij(t) along the straight segment from the
+        old to the new, so its closest point to i is that segment's to the origin). The robots whose
+        plans i must keep clear of (formation.separation_range_m)."""
+        out: set[int] = set()
+        for j in self.ids:
+            if j == i:
+                continue
+            segs = [(self.shape.s(i, j)[:3], self.shape.s(i, j)[:3])]
+            segs += [(ph.old_shape.s(i, j)[:3], ph.new_shape.s(i, j)[:3]) for ph in self.phases]
+            if any(_closest_to_origin(a, b) <= radius_m for a, b in segs):
+                out.add(j)
+        return out
+
     def boundaries_ns(self) -> list[tuple[int, int]]:
         """(start, end) of every change, fleet ns (for the phase events)."""
         return [(ph.start_ns, ph.end_ns) for ph in self.phases]
+
+
+def _closest_to_origin(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from the origin to the segment [a, b]."""
+    d = b - a
+    dd = float(d @ d)
+    u = 0.0 if dd == 0.0 else min(1.0, max(0.0, -float(a @ d) / dd))
+    return float(np.linalg.norm(a + u * d))

@@ -188,11 +188,15 @@ class FormationConfig:
     silent_after_s: float = 0.25
     silent_growth_mps: float = 0.25
     silent_radius_max_m: float = 0.25
+    # The robots whose plans a follower keeps clear of: those whose slot comes within this of its own at
+    # some time of the schedule, besides the ones it hears (traffic flat in N; docs/formation.md).
+    separation_range_m: float = 1.5
 
     def _check(self, p: str) -> None:
         positive(f"{p}.horizon_s", self.horizon_s)
         if self.min_separation_m is not None:
             positive(f"{p}.min_separation_m", self.min_separation_m)
+        positive(f"{p}.separation_range_m", self.separation_range_m)
         for k in ("separation_margin_m", "silent_after_s", "silent_growth_mps", "silent_radius_max_m"):
             if not getattr(self, k) >= 0:
                 raise ScenarioError(f"{p}.{k}: must be >= 0, got {getattr(self, k)}")
@@ -533,8 +537,33 @@ class Scenario:
 
     @property
     def netem_config(self) -> NetemConfig:
-        """The ``[netem]`` table as the link model's typed configuration (ideal links when absent)."""
-        return config_from_mapping(self.netem or {}, self.robot_ids)
+        """The ``[netem]`` table as the link model's typed configuration (ideal links when absent).
+
+        Without ``[netem].neighbours`` netem forwards along the formation's graph: robot j's plans go to
+        the robots that hear j at some time of the schedule (:meth:`listening`) — all-to-all stays
+        ``None``, as before."""
+        cfg = config_from_mapping(self.netem or {}, self.robot_ids)
+        if cfg.neighbours is None and "neighbours" not in (self.netem or {}):
+            dests = self.plan_destinations()
+            if any(len(v) < len(self.robot) - 1 for v in dests.values()):
+                cfg = dataclasses.replace(cfg, neighbours=dests)
+        return cfg
+
+    def listening(self) -> dict[int, tuple[int, ...]]:
+        """``{i: robots whose plans i takes}``: every robot i has a weight on at some time of the formation's
+        schedule (``ShapeSchedule.hears``) and, with separation on, every robot whose slot comes within
+        ``formation.separation_range_m`` of i's (``ShapeSchedule.near``); a leader takes none. What a robot
+        subscribes to (plans, done markers) and what its lockstep inputs wait for: traffic that follows the
+        graph (issue 11)."""
+        return _listening(self)
+
+    def plan_destinations(self) -> dict[int, tuple[int, ...]]:
+        """``{j: robots that take j's plans}`` (the transpose of :meth:`listening`): netem's edges."""
+        out: dict[int, list[int]] = {j: [] for j in self.robot_ids}
+        for i, js in self.listening().items():
+            for j in js:
+                out[j].append(i)
+        return {j: tuple(sorted(v)) for j, v in out.items()}
 
     @property
     def vehicle_links(self) -> dict[str, LinkParams]:
@@ -837,3 +866,16 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
         raise ScenarioError(f"scenario {str(p)!r}: not valid TOML: {e}") from None
     apply_overrides(data, overrides)
     return parse_scenario(data, source=str(p))
+
+
+def _listening(s: Scenario) -> dict[int, tuple[int, ...]]:
+    f = s.formation
+    if f is None:
+        return {r.id: () for r in s.robot}
+    sched = s.shape_schedule()
+
+    def takes(i: int) -> set[int]:
+        near = sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
+        return sched.hears(i) | near
+
+    return {r.id: (() if r.role != "follower" else tuple(sorted(takes(r.id)))) for r in s.robot}
