@@ -30,6 +30,7 @@ def _fly(children, tmp_path, name, overrides=(), scenario="formation.toml"):
     return load_scenario(SCENARIOS / scenario, list(overrides)), load_run(out)
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_formation_holds_and_survives_a_killed_follower(children, tmp_path):
     t_kill_s = 11.0
@@ -69,6 +70,7 @@ def test_formation_holds_and_survives_a_killed_follower(children, tmp_path):
     assert not [e for e in run.events if e.get("kind") == "collision"]
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_large_initial_shape_error_converges(children, tmp_path):
     err = "[0.5, -0.4, 0.3, 0.4]"

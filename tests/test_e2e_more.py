@@ -44,6 +44,7 @@ def test_virtual_leader_leads_three_followers(children, tmp_path):
         assert np.sqrt(np.mean(err**2)) < 0.0105  # 0.57-0.69 cm measured (lab plant)
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(400)
 def test_silent_robot_parks_and_the_others_drop_it(children, tmp_path):
     t_f = 8.0
@@ -74,6 +75,7 @@ def test_silent_robot_parks_and_the_others_drop_it(children, tmp_path):
     assert not [e for e in run.events if e.get("kind") == "collision"]
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(300)
 def test_rotor_mode_runs_eq2_in_the_agent(children, tmp_path):
     from formflight.tools.mcaplog import load_msgpack

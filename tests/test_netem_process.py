@@ -287,6 +287,7 @@ def _link_counts(mcap: Path, end_ns: int) -> tuple[Counter, Counter]:
     return sent, got
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(240)
 def test_two_runs_with_the_same_seed_deliver_the_same_plans_at_the_same_ticks(children, tmp_path):
     sets = ["netem.success_prob=0.6", "leader.duration_s=4", "fleet.duration_s=7"]

@@ -206,6 +206,7 @@ def test_formation_across_namespaces_lockstep_with_cut_link(children, tmp_path):
         assert abs(sum(after[-1].values()) - 1.0) < 1e-9
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @needs_netns
 @pytest.mark.timeout(180)
 def test_formation_across_namespaces_realtime(children, tmp_path):
