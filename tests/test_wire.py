@@ -297,6 +297,17 @@ def _fields(m) -> dict:
     return out
 
 
+def _changed(good: dict, changes: dict) -> bytes:
+    """``good`` with ``changes`` applied ("DELETE" removes a key), packed."""
+    d = dict(good)
+    for k, v in changes.items():
+        if v == "DELETE":
+            d.pop(k, None)
+        else:
+            d[k] = v
+    return msgpack.packb(d, use_bin_type=True)
+
+
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cls=st.sampled_from([State, Command, Plan]), changes=st.dictionaries(
     st.sampled_from(["id", "t_ns", "seq", "mode", "session", "thrust", "q_d", "w_d", "f", "p", "v", "q", "w",
@@ -308,13 +319,7 @@ def test_fast_decoding_gives_the_readers_verdict_and_message(cls, changes, expec
     import formflight.wire.messages as wm
 
     monkeypatch = pytest.MonkeyPatch()
-    d = dict(_GOOD[cls])
-    for k, v in changes.items():
-        if v == "DELETE":
-            d.pop(k, None)
-        else:
-            d[k] = v
-    data = msgpack.packb(d, use_bin_type=True)
+    data = _changed(_GOOD[cls], changes)
 
     def outcome():
         try:
@@ -338,13 +343,7 @@ def test_a_command_read_as_a_done_marker_gets_the_commands_verdict(changes, expe
     when Command takes it, with the same id, seq, stamp, mode and session, and raises the same error otherwise."""
     from formflight.wire.messages import CommandMarker
 
-    d = dict(_GOOD[Command])
-    for k, v in changes.items():
-        if v == "DELETE":
-            d.pop(k, None)
-        else:
-            d[k] = v
-    data = msgpack.packb(d, use_bin_type=True)
+    data = _changed(_GOOD[Command], changes)
 
     def outcome(read):
         try:
