@@ -239,16 +239,11 @@ class AgentCore:
         """A run-time change may not need a plan some follower does not take: subscriptions follow the
         scenario's schedule and are fixed at start (Scenario.listening). Every robot checks every robot,
         so all accept or all refuse."""
-        f, listening = self.s.formation, self.s.listening()
-        assert f is not None
-        for r in self.s.robot:
-            if r.role != "follower":
-                continue
-            need = sched.hears(r.id) | (sched.near(r.id, max(f.separation_range_m, self.s.min_separation_m))
-                                        if f.separation else set())
-            missing = sorted(need - set(listening[r.id]))
+        taken, needed = self.s.listening(), self.s.listening(sched)
+        for i in sorted(needed):
+            missing = sorted(set(needed[i]) - set(taken[i]))
             if missing:
-                raise ScenarioError(f"formation/change: robot {r.id} would need the plans of {missing}, which it does "
+                raise ScenarioError(f"formation/change: robot {i} would need the plans of {missing}, which it does "
                                     "not take (put a change of graph or of neighbours in the scenario's "
                                     "formation.change)")
 

@@ -429,7 +429,7 @@ def _claims_table(md: _Md, beside: _Md | None, beside_name: str, ours_name: str)
             f"| {c} | {p} | {o} | {v} |" for c, p, o, v in md.claims]
     rows = [f"| claim | paper | ours ({ours_name}) | verdict | {beside_name} | verdict |", "|---|---|---|---|---|---|"]
     by_text = {c: (o, v) for c, _, o, v in beside.claims}
-    same_order = [c for c, *_ in md.claims] == [c for c, *_ in beside.claims] or len(md.claims) == len(beside.claims)
+    same_order = len(md.claims) == len(beside.claims)
     for k, (c, p, o, v) in enumerate(md.claims):
         o2, v2 = (beside.claims[k][2], beside.claims[k][3]) if same_order else by_text.get(c, ("—", "—"))
         rows.append(f"| {c} | {p} | {o} | {v} | {o2} | {v2} |")

@@ -549,13 +549,13 @@ class Scenario:
                 cfg = dataclasses.replace(cfg, neighbours=dests)
         return cfg
 
-    def listening(self) -> dict[int, tuple[int, ...]]:
+    def listening(self, schedule: ShapeSchedule | None = None) -> dict[int, tuple[int, ...]]:
         """``{i: robots whose plans i takes}``: every robot i has a weight on at some time of the formation's
         schedule (``ShapeSchedule.hears``) and, with separation on, every robot whose slot comes within
         ``formation.separation_range_m`` of i's (``ShapeSchedule.near``); a leader takes none. What a robot
         subscribes to (plans, done markers) and what its lockstep inputs wait for: traffic that follows the
-        graph (issue 11)."""
-        return _listening(self)
+        graph (issue 11). ``schedule``: another schedule than the scenario's (a run-time change's)."""
+        return _listening(self, schedule)
 
     def plan_destinations(self) -> dict[int, tuple[int, ...]]:
         """``{j: robots that take j's plans}`` (the transpose of :meth:`listening`): netem's edges."""
@@ -868,11 +868,11 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     return parse_scenario(data, source=str(p))
 
 
-def _listening(s: Scenario) -> dict[int, tuple[int, ...]]:
+def _listening(s: Scenario, sched: ShapeSchedule | None) -> dict[int, tuple[int, ...]]:
     f = s.formation
     if f is None:
         return {r.id: () for r in s.robot}
-    sched = s.shape_schedule()
+    sched = sched if sched is not None else s.shape_schedule()
 
     def takes(i: int) -> set[int]:
         near = sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
