@@ -46,6 +46,9 @@ __all__ = ["AgentCore", "TickOutput", "StateEstimate", "command_path_delay_s"]
 
 _NS = 1_000_000_000
 _CLEAR_OF_GROUND_M = 0.15  # above its ground height a taking-off robot counts as airborne
+# A wreck slides in its own ground effect as it comes down (0.15 m measured, docs/formation.md): the touchdown
+# keeps this much more from where its failsafe would bring it down than the separation keeps in flight.
+_TOUCHDOWN_MARGIN_M = 0.15
 
 
 def command_path_delay_s(s: Scenario) -> float:
@@ -177,7 +180,9 @@ class AgentCore:
                 self.separation = SeparationConfig(
                     min_separation_m=s.min_separation_m, margin_m=f.separation_margin_m,
                     silent_after_s=f.silent_after_s, silent_growth_mps=f.silent_growth_mps,
-                    silent_radius_max_m=f.silent_radius_max_m)
+                    silent_radius_max_m=f.silent_radius_max_m, coast_tau_s=f.silent_coast_tau_s,
+                    dead_after_s=max(f.failure_timeout_s, f.silent_after_s),
+                    **({} if f.silent_descent_mps is None else {"descent_mps": f.silent_descent_mps}))
             hc = HorizonConfig(horizon_s=f.horizon_s, degree=f.degree, knots_s=tuple(f.knots_s),
                                continuity=f.continuity, separation=self.separation,
                                **({"kappa": tuple(f.kappa)} if f.kappa else {}))
@@ -191,9 +196,13 @@ class AgentCore:
                 self.listens_to = list(s.listening()[robot_id])
                 self.neighbours = NeighbourTable(robot_id, self.nominal_row, f.failure_timeout_s,
                                                  others=self.listens_to)
+                if self.separation is not None:
+                    self.fsm.touchdown_keepouts = self._wreck_keepouts
         self._changes_marked: set[tuple[int, str]] = set()  # (change, "start" | "end") events emitted
         self._pending_events: list[tuple[str, dict[str, Any]]] = []
         self._park_plan: PiecewisePolynomial | None = None  # a silent follower's transfer to its park point
+        self._coasts: dict = {}  # the silent neighbours' failsafe predictions (agent/separation.py), built once
+        self._seen: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # silent neighbours on the mocap
         self.separation_counts = {"constrained": 0, "infeasible": 0}
         self._infeasible_run = 0
         self.constrained_solve_s: list[float] = []
@@ -205,6 +214,19 @@ class AgentCore:
         """A neighbour's plan arrived (at fleet time ``t_ns``)."""
         if not self.is_leader and sender in self.listens_to:
             self.neighbours.on_plan(sender, plan, t_ns)
+
+    def silent_neighbours(self, t_ns: int) -> list[int]:
+        """The robots this one keeps clear of that have sent no plan for ``silent_after_s``: the shell reads
+        their mocap states for them (:meth:`on_seen`), and only for them."""
+        if self.separation is None or self.is_leader:
+            return []
+        after = int(round(self.separation.silent_after_s * _NS))
+        return [j for j, (_, heard) in self.neighbours.heard().items() if t_ns - heard > after]
+
+    def on_seen(self, robot: int, t_ns: int, p: np.ndarray, v: np.ndarray) -> None:
+        """A silent robot's vehicle as the mocap saw it at ``t_ns`` (the lab's motion capture sees every
+        vehicle, alive or not): its separation column starts there (agent/separation.py)."""
+        self._seen[int(robot)] = (int(t_ns), np.asarray(p, float), np.asarray(v, float))
 
     def distrust(self, sender: int, t_ns: int) -> None:
         """The shell refused ``sender``'s plans repeatedly (shell.guard): weight 0 as for a failure."""
@@ -371,6 +393,23 @@ class AgentCore:
         away = away / n if n > 1e-6 else np.array([0.0, 1.0])
         return np.array([p[0] + 2.0 * away[0], p[1] + 2.0 * away[1], p[2]])
 
+    def _wreck_keepouts(self, t_ns: int) -> list[tuple[float, float, float]]:
+        """Where a neighbour presumed dead comes down if its failsafe lands it (its predicted column's foot),
+        with the radius the separation keeps from it plus the touchdown margin: no robot lands on a wreck.
+        With a wreck about, the others' touchdowns too (where their plans hold: a robot moved off its own
+        spot must not land on a neighbour's)."""
+        assert self.separation is not None
+        keep = self.separation.keep_m
+        obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
+                                   seen=self._seen)
+        wrecks = [(float(x), float(y), keep + o.radius_m + _TOUCHDOWN_MARGIN_M) for o in obstacles
+                  if o.floor_m is not None and o.lookahead_s is None
+                  for x, y in [o.plan.evaluate(o.plan.t_end_ns)[:2]]]
+        if not wrecks:
+            return []
+        return wrecks + [(float(x), float(y), keep) for o in obstacles if o.floor_m is None
+                         for x, y in [o.plan.evaluate(o.plan.t_end_ns)[:2]]]
+
     def _follower(self, t_ns: int, out: TickOutput) -> None:
         assert self.schedule is not None and self.horizon is not None
         row = self.schedule.row(self.id, t_ns)
@@ -426,7 +465,8 @@ class AgentCore:
         h = self.horizon
         obstacles = []
         if self.separation is not None:
-            obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation)
+            obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
+                                   seen=self._seen)
         try:
             plan = h.update(t_ns, initial, plans, weights, shape_to, obstacles=obstacles, previous=self.last_plan,
                             own_id=self.id)

@@ -29,7 +29,10 @@ Design:
   x₀ + v₀T/2 (where a smooth stop from speed v₀ in time T naturally ends).
 * Landing descends to ``ground_z_m + ground_margin_m`` at the reference's x, y, taking
   ``max(land_s, (35/16)·h/land_speed_mps)`` (35/16 is the peak-to-mean speed ratio of the degree-7
-  rest-to-rest profile, so ``land_speed_mps`` bounds the peak descent speed).
+  rest-to-rest profile, so ``land_speed_mps`` bounds the peak descent speed). The touchdown point is
+  moved out of any keep-out disc :attr:`~FlightStateMachine.touchdown_keepouts` gives (a silent robot's
+  predicted wreck, agent/core.py): to the nearest point outside them all; the robot then first moves
+  there at its hover height, then descends.
 * Abort paths: :meth:`~FlightStateMachine.command_hover` brakes to a hover from takeoff,
   goto_start or track (a follower that has no neighbour left), or follows a given plan such as a
   transfer to a parking point, and holds it for ``hold_s`` (default ``hover_s``; ``math.inf``
@@ -45,6 +48,7 @@ Design:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -61,6 +65,7 @@ __all__ = [
     "smooth_transfer",
     "transfer_from_state",
     "hold",
+    "clear_of",
 ]
 
 _DEGREE = 7
@@ -183,6 +188,33 @@ def hold(t0_ns: int, x: np.ndarray) -> PiecewisePolynomial:
     return PiecewisePolynomial(t0_ns=int(t0_ns), durations_s=np.array([1.0]), coeffs=c)
 
 
+def clear_of(xy: np.ndarray, discs: Sequence[tuple[float, float, float]]) -> np.ndarray:
+    """The point nearest ``xy`` outside every disc (x, y, radius): ``xy`` itself when outside all, else
+    the nearest of the discs' edge points (each disc's radial projection of ``xy`` and 32 points round
+    it) outside all of them; a point at a disc's very centre leaves along +y."""
+    out = np.array(xy, dtype=float)
+    disc = np.asarray(discs, dtype=float).reshape(-1, 3)
+
+    def outside(q: np.ndarray) -> np.ndarray:  # (M, 2) → (M,)
+        return (np.hypot(q[:, None, 0] - disc[:, 0], q[:, None, 1] - disc[:, 1]) >= disc[:, 2] - 1e-9).all(axis=1)
+
+    if outside(out[None])[0]:
+        return out
+    ang = np.linspace(0.0, 2.0 * math.pi, 32, endpoint=False)
+    cands = []
+    for cx, cy, r in disc:
+        d = out - (cx, cy)
+        n = math.hypot(d[0], d[1])
+        u = d / n if n > 1e-9 else np.array([0.0, 1.0])
+        cands.append(np.array([[cx, cy]]) + r * np.vstack([u, np.stack([np.cos(ang), np.sin(ang)], axis=1)]))
+    q = np.concatenate(cands)
+    q = q[outside(q)]
+    if not len(q):
+        return out
+    dist = np.hypot(q[:, 0] - out[0], q[:, 1] - out[1])
+    return q[np.flatnonzero(dist <= dist.min() + 1e-9)[0]]  # ties: the radial projection (listed first)
+
+
 def _ns(seconds: float) -> int:
     return int(round(seconds * 1e9))
 
@@ -200,6 +232,8 @@ class FlightStateMachine:
         self._ref: PiecewisePolynomial | None = None
         self._last_plan: PiecewisePolynomial | None = None
         self._phase_end_ns: int | None = None  # end of the current transfer, or of the hover
+        # Called when a landing begins, with its time: discs (x, y, radius) the touchdown must be outside.
+        self.touchdown_keepouts: Callable[[int], Sequence[tuple[float, float, float]]] | None = None
 
     # -- public state
 
@@ -327,7 +361,20 @@ class FlightStateMachine:
         T = max(s.land_s, _PEAK_TO_MEAN_SPEED * max(float(d0[0, 2]) - ground, 0.0) / s.land_speed_mps)
         target = d0[0] + 0.5 * T * d0[1]  # x, y and ψ brake to a stop if still moving
         target[2] = ground
-        self._ref = transfer_from_state(t_ns, T, d0, target)
+        aside = target[:2].copy()
+        if self.touchdown_keepouts is not None:
+            aside = clear_of(target[:2], self.touchdown_keepouts(t_ns))
+        if np.allclose(aside, target[:2]):
+            self._ref = transfer_from_state(t_ns, T, d0, target)
+        else:  # a wreck below: move aside at this height first, then descend (never diagonally past it)
+            over = target.copy()
+            over[:2], over[2] = aside, d0[0, 2]
+            t_side = max(s.land_s, _PEAK_TO_MEAN_SPEED * float(np.linalg.norm(aside - d0[0, :2])) / s.land_speed_mps)
+            side = transfer_from_state(t_ns, t_side, d0, over)
+            target[:2] = aside
+            down = smooth_transfer(side.t_end_ns, T, over, target)
+            self._ref = PiecewisePolynomial(t_ns, np.concatenate([side.durations_s, down.durations_s]),
+                                            np.concatenate([side.coeffs, down.coeffs]))
         self._phase_end_ns = self._ref.t_end_ns
         self._switch(t_ns, FlightPhase.LAND, reason)
 

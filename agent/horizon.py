@@ -61,9 +61,17 @@ from math import comb, factorial
 
 import numpy as np
 
-from formflight.agent.separation import Obstacle, SeparatingPlanes, SeparationConfig, SeparationInfeasible
+from formflight.agent.separation import (
+    Obstacle,
+    SeparatingPlanes,
+    SeparationConfig,
+    SeparationInfeasible,
+    column_points,
+)
 from formflight.wire.formation_change import smoothstep_array
 from formflight.wire.poly import PiecewisePolynomial
+
+_FAR_M = 1e4  # an obstacle sample moved this far is out of every row
 
 __all__ = ["HorizonConfig", "RecedingHorizonPlanner", "bench_horizon", "kappa_for_pole", "AXES",
            "SeparationInfeasible"]
@@ -534,7 +542,7 @@ class RecedingHorizonPlanner:
             coeffs = self._p_mat @ xd + self._g_mat @ d  # (m·(n+1), 4), seconds, segment-major
             self.last_separation = "off"
             if self.separation is not None and obstacles:
-                coeffs = self._separate(int(t_c_ns), coeffs, obstacles, previous, own_id)
+                coeffs = self._separate(int(t_c_ns), coeffs, obstacles, previous, own_id, d[0, :3])
             return self._plan(t_c_ns, coeffs)
         finally:
             self.last_solve_s = time.perf_counter() - t0
@@ -588,14 +596,21 @@ class RecedingHorizonPlanner:
         return pw @ c.T, dpw @ c.T
 
     def _separate(self, t_c_ns: int, coeffs: np.ndarray, obstacles: Sequence[Obstacle],
-                  previous: PiecewisePolynomial | None, own_id: int) -> np.ndarray:
-        """The plan's coefficients with the separation rows of agent/separation.py met (eq. 7 + (S))."""
+                  previous: PiecewisePolynomial | None, own_id: int, p0: np.ndarray) -> np.ndarray:
+        """The plan's coefficients with the separation rows of agent/separation.py met (eq. 7 + (S)).
+        ``p0``: this robot's position at t_c (the plan's initial value)."""
         sep = self.separation
         assert sep is not None
         obs_p = self._obstacle_samples(t_c_ns, obstacles, velocity=False)  # (J, K, 3)
         radii = [o.radius_m for o in obstacles]
         p_unc = sep.rows[0] @ coeffs[:, :3]
-        rel = p_unc[None] - obs_p
+        columns = any(o.floor_m is not None for o in obstacles)  # a silent robot: a column to the ground
+        if any(o.lookahead_s is not None for o in obstacles):
+            obs_p = obs_p.copy()
+            for n, o in enumerate(obstacles):
+                if o.lookahead_s is not None:  # rows only up to its lookahead: park the rest far away
+                    obs_p[n, sep.tau_s > o.lookahead_s, 0] += _FAR_M
+        rel = p_unc[None] - (column_points(obs_p, obstacles, p_unc[:, 2]) if columns else obs_p)
         d2 = np.einsum("jka,jka->jk", rel, rel)
         if max(radii) == 0.0:  # the usual case: one keep distance for all
             free = d2.min() >= sep.cfg.keep_m**2
@@ -603,6 +618,8 @@ class RecedingHorizonPlanner:
         else:
             keep = sep.cfg.keep_m + np.array(radii)
             free = bool(np.all(d2 >= (keep * keep)[:, None]))
+        if not free:
+            keep = self._way_out(t_c_ns, obstacles, keep, p0)
         if free:
             self.last_separation = "free"
             return coeffs
@@ -610,6 +627,8 @@ class RecedingHorizonPlanner:
         lin_p = lin_v = None
         if previous is not None:
             lin_p, lin_v = self._linearisation(previous, t_c_ns)
+        if columns:
+            obs_p = column_points(obs_p, obstacles, (p_unc if lin_p is None else lin_p)[:, 2])
         try:
             delta = sep.solve(coeffs, keep, obs_p, obs_v, np.array([o.id for o in obstacles]), own_id, lin_p, lin_v,
                               p_unc=p_unc)
@@ -621,6 +640,25 @@ class RecedingHorizonPlanner:
             return coeffs
         out = coeffs.copy()
         out[:, :3] += delta
+        return out
+
+    def _way_out(self, t_c_ns: int, obstacles: Sequence[Obstacle], keep: np.ndarray, p0: np.ndarray) -> np.ndarray:
+        """(J,) ``keep``, or (J, K) where this robot is already closer than its keep to an obstacle at t_c
+        (it appeared, or its radius grew, inside): there the rows ask the distance to grow back at
+        ``exit_speed_mps`` from what it is now, min(keep, d₀ + v τ_k), so the QP has a way out instead of
+        no answer (a brake that stays inside)."""
+        sep = self.separation
+        assert sep is not None
+        now = _batch_samples([o.plan for o in obstacles], t_c_ns, np.zeros(1), 0)[:, 0, 0, :3]  # (J, 3)
+        for n, o in enumerate(obstacles):
+            if o.floor_m is not None:
+                now[n, 2] = min(max(p0[2], o.floor_m), now[n, 2] + o.radius_m)
+        d0 = np.linalg.norm(now - p0, axis=1)
+        inside = d0 < keep
+        if not inside.any():
+            return keep
+        out = np.repeat(keep[:, None], sep.tau_s.size, axis=1)
+        out[inside] = np.minimum(keep[inside, None], d0[inside, None] + sep.cfg.exit_speed_mps * sep.tau_s[None, :])
         return out
 
     def brake(self, t_c_ns: int, initial: np.ndarray, previous: PiecewisePolynomial,

@@ -25,8 +25,10 @@ import hashlib
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import zenoh
@@ -45,6 +47,7 @@ from formflight.shell.lockstep import (
 from formflight.shell.runtime import (
     EventSink,
     Inbox,
+    Received,
     Rejects,
     add_process_args,
     decode,
@@ -55,7 +58,16 @@ from formflight.shell.runtime import (
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.formation_change import FormationChange
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, CommandMarker, FormationChangeRequest, Plan, State, Status
+from formflight.wire.messages import (
+    Clock,
+    Command,
+    CommandMarker,
+    FormationChangeRequest,
+    Plan,
+    State,
+    Status,
+    max_payload,
+)
 from formflight.wire.scenario import Scenario
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
@@ -64,6 +76,15 @@ __all__ = ["AgentProcessConfig", "main", "cli"]
 
 # A neighbour's cmd/<j> is only its done marker here: read as one (same checks, no setpoint arrays).
 _MARKERS = {"cmd": CommandMarker}
+_SEEN_RING = 4  # mocap states kept per robot kept clear of (a few ticks: the one before this tick is in it)
+_STATE_MAX_B = max_payload("state")
+
+
+def _keep_raw(ring: deque, sample) -> None:
+    """Zenoh's thread: keep a neighbour's state as it came (a deque append is atomic); one larger than a
+    state can be is not even copied (decoding would refuse it)."""
+    if len(sample.payload) <= _STATE_MAX_B:
+        ring.append(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
 
 def session_id(s: Scenario, robot_id: int) -> int:
@@ -112,6 +133,16 @@ class _Agent:
             for j in self.hears:
                 subs += [self.keys.plan(j), self.keys.cmd(j) if has_vehicle[j] else self.keys.ack(f"agent/{j}")]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in subs]
+        # The mocap states of the robots it keeps clear of, kept raw (the last few, nothing decoded, the loop
+        # not woken) and read only when one falls silent: the lab's motion capture sees a dead robot too.
+        self._seen_raw: dict[int, deque[Received]] = {}
+        if self.core.separation is not None and not self.core.is_leader:
+            for j in self.core.listens_to:
+                if has_vehicle.get(j):
+                    ring: deque[Received] = deque(maxlen=_SEEN_RING)
+                    self._seen_raw[j] = ring
+                    self.subs.append(session.declare_subscriber(
+                        self.keys.state(j), zenoh.handlers.Callback(partial(_keep_raw, ring), indirect=False)))
         self.pub_plan = session.declare_publisher(self.keys.plan(self.id), congestion_control=_BLOCK)
         self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id), congestion_control=_BLOCK)
         self.pub_ack = session.declare_publisher(self.keys.ack(f"agent/{self.id}"), congestion_control=_BLOCK)
@@ -222,9 +253,28 @@ class _Agent:
             self.plan_ages_ms.append((t_ns - m.t_ns) * 1e-6)
             self.core.on_plan(m.id, poly, m.t_ns if self.lockstep else self.now_ns)
 
+    def _see(self, t_ns: int) -> None:
+        """Hand the core the mocap state of each silent neighbour: the newest stamped before this tick in
+        lockstep (the world published it before this robot's own state of t_ns, on the same link: the same
+        one in every run), the newest in realtime. Decoded and checked like any message."""
+        for j in self.core.silent_neighbours(t_ns):
+            ring = self._seen_raw.get(j)
+            if not ring:
+                continue
+            best = None
+            for rec in list(ring):
+                msg = decode(rec, self.rejects, now_ns=t_ns, tolerance_ns=self.tolerance_ns)
+                if isinstance(msg, State) and (msg.t_ns < t_ns or not self.lockstep) and (
+                        best is None or msg.t_ns > best.t_ns):
+                    best = msg
+            if best is not None:
+                self.core.on_seen(j, best.t_ns, best.p, best.v)
+
     def _run_tick(self, t_ns: int, est: StateEstimate | None) -> None:
         self.now_ns = t_ns
         self._feed_plans(t_ns)
+        if self._seen_raw:
+            self._see(t_ns)
         out = self.core.tick(t_ns, est)
         if out.plan is not None:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,

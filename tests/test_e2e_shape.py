@@ -152,7 +152,8 @@ def test_run_time_change_under_loss(children, tmp_path):
 def test_silent_robot_drifting_into_the_formation(children, tmp_path):
     """Robot 4 falls silent behind the formation and heads for a park point on the leader's path, through
     the 1.2 m gap between robots 2 and 3 (too narrow for it): it replans around their plans and presses
-    into the gap, they keep clear of its last plan for a while, nobody touches."""
+    into the gap, they keep clear of it where the mocap sees it (docs/formation.md), nobody touches.
+    Measured: 2-4 0.674 m, 3-4 0.667 m, and 0.635 m from the leader (which avoids no one)."""
     t_f = 4.0
     ov = [*COURSE, f"failure=[{{robot = 4, t_s = {t_f}, kind = \"silent\", park = [1.2, 0.0, 1.0]}}]"]
     out, proc = _start(children, tmp_path, "drift", ov)
@@ -169,3 +170,34 @@ def test_silent_robot_drifting_into_the_formation(children, tmp_path):
     print(f"drift: robot 4 came within {np.linalg.norm(p4[late] - lead[late], axis=1).min():.2f} m of the leader",
           file=sys.stderr)
     assert np.linalg.norm(p4[late] - lead[late], axis=1).min() < 1.0 and max(d[(2, 4)], d[(3, 4)]) < 0.75
+
+
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
+@pytest.mark.timeout(400)
+def test_a_crashed_robots_vehicle_is_kept_clear_of_down_to_the_ground(children, tmp_path):
+    """Robot 2's process is killed in a turn (the chaos test's seed 1, in lockstep): its firmware failsafe
+    levels the vehicle, which coasts 0.3-0.5 m toward robot 4's slot as it descends, and lands there. The
+    followers keep clear of where that failsafe flies it (a column down to the ground, never forgotten) and
+    land clear of the wreck: no follower's centre comes within min_separation of it, through the landing.
+    Measured: robot 3 0.95 m, robot 4 0.86 m (on landing); without the prediction robot 4 hit it. The
+    leader avoids no one (docs/formation.md): it passes 0.50 m from it, without contact."""
+    t_kill = 9.8
+    ov = ["leader.duration_s=8", f"failure=[{{robot = 2, t_s = {t_kill}, kind = \"crash\"}}]"]
+    out, proc = _start(children, tmp_path, "crash", ov)
+    scen, run = _finish(tmp_path, "crash", out, proc, ov)
+    assert not _events(run, "collision")
+    t2, p2 = run.truth_t[2], run.truth_p[2]
+    closest = {}
+    for j in (1, 3, 4):
+        m = np.isin(run.truth_t[j], t2) & (run.truth_t[j] >= t_kill * _NS)
+        tj = run.truth_t[j][m]
+        closest[j] = float(np.linalg.norm(run.truth_p[j][m] - p2[np.isin(t2, tj)], axis=1).min())
+    print("crash: closest approach to robot 2's vehicle after the kill (m)",
+          {k: round(v, 3) for k, v in closest.items()},
+          file=sys.stderr)
+    assert min(closest[3], closest[4]) >= scen.min_separation_m, closest
+    assert p2[-1, 2] < 0.06 and np.linalg.norm(p2[-1, :2] - p2[np.searchsorted(t2, t_kill * _NS), :2]) > 0.2, \
+        "it came down, away from where it died"
+    d = min_pair_distances(run)
+    assert min(v for k, v in d.items() if 2 not in k) >= scen.min_separation_m, d
+    assert not _events(run, "separation_infeasible")

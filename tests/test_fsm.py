@@ -14,6 +14,7 @@ from formflight.agent.fsm import (
     FlightPhase,
     FlightSchedule,
     FlightStateMachine,
+    clear_of,
     hold,
     smooth_transfer,
     transfer_from_state,
@@ -181,6 +182,33 @@ def test_command_hover_indefinite_and_command_land():
     assert not fsm.command_land(30 * S + TICK, "operator")
     fsm.update(40 * S, GROUND[:3], GROUND[3], None, START)
     assert [e.new for e in fsm.pop_events()] == [Ph.TAKEOFF, Ph.HOVER, Ph.LAND, Ph.LANDED]
+
+
+def test_a_landing_touches_down_outside_every_keep_out_disc():
+    """A silent robot's predicted wreck (agent/core.py gives the discs): the touchdown moves radially out of
+    it to its edge; with none in the way the robot lands where it hovers."""
+    fsm = FlightStateMachine(FlightSchedule(takeoff_at_ns=0, track_start_ns=5 * S))
+    asked = []
+    fsm.touchdown_keepouts = lambda t: asked.append(t) or [(wreck[0], wreck[1], 0.89)]
+    for t in range(0, S, TICK):
+        fsm.update(t, GROUND[:3], GROUND[3], None, START)
+    assert fsm.command_hover(S, "abort", hold_s=math.inf)
+    for t in range(S, 4 * S, TICK):
+        fsm.update(t, GROUND[:3], GROUND[3], None, START)
+    hover = fsm.reference.evaluate(4 * S)
+    wreck = hover[:2] + [0.3, 0.0]
+    assert fsm.command_land(4 * S, "operator") and asked == [4 * S]
+    touch = fsm.reference.evaluate(fsm.reference.t_end_ns)
+    assert np.hypot(touch[0] - wreck[0], touch[1] - wreck[1]) == pytest.approx(0.89)
+    assert touch[1] == pytest.approx(hover[1], abs=1e-9) and touch[0] < hover[0], "radially away"
+    ref = fsm.reference
+    aside = ref.evaluate(ref.t0_ns + int(round(ref.knots_s[1] * S)))
+    assert ref.n_segments == 2 and aside[2] == pytest.approx(hover[2], abs=1e-9), "aside at its height, then down"
+    np.testing.assert_allclose(aside[:2], touch[:2], atol=1e-9)
+    np.testing.assert_allclose(clear_of([0.0, 0.0], [(1.0, 0.0, 0.5)]), [0.0, 0.0])
+    np.testing.assert_allclose(clear_of([1.0, 0.0], [(1.0, 0.0, 0.5)]), [1.0, 0.5])  # at the centre: +y
+    out = clear_of([0.0, 0.0], [(0.2, 0.0, 0.5), (-0.5, 0.0, 0.5)])  # two overlapping discs
+    assert np.hypot(out[0] - 0.2, out[1]) >= 0.5 - 1e-9 and np.hypot(out[0] + 0.5, out[1]) >= 0.5 - 1e-9
 
 
 def test_command_hover_along_a_parking_plan():

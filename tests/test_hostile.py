@@ -31,7 +31,7 @@ from hypothesis import strategies as st
 from formflight.shell.guard import PlanGuard, PlanLimits
 from formflight.shell.lockstep import CommandGate, FleetClock, StateGate
 from formflight.tools.mcaplog import channel_counts
-from formflight.tools.metrics import formation_shape, pair_shape_error
+from formflight.tools.metrics import formation_shape, min_pair_distances, pair_shape_error
 from formflight.tools.rundata import load_run
 from formflight.wire.keys import parse_key
 from formflight.wire.messages import MESSAGE_TYPES, WireError, precheck
@@ -475,12 +475,29 @@ def _chaos(children, tmp_path, seed: int, sets=()) -> None:
     v = np.diff(z) / np.diff(t * 1e-9)
     assert v[after[1:]].min() > -1.5, "it fell rather than descended"
     assert (z[landed[0]:] < 0.1).all(), "it took off again"
-    rms = _flight_ok(run, scen, scen.leader.start_s + 2.0, scen.track_end_s, skip=(victim,))
+    _flight_ok(run, scen, scen.leader.start_s + 2.0, scen.track_end_s, skip=(victim,))  # nobody falls
+    before = _flight_ok(run, scen, scen.leader.start_s + 2.0, t_kill, skip=(victim,))
+    after = _flight_ok(run, scen, t_kill, scen.track_end_s, skip=(victim,))
+    # The followers keep clear of the dead robot's vehicle (its failsafe's column, docs/formation.md) all the
+    # way down and on the ground; the leader avoids no one (it is the formation's reference).
+    closest = {}
+    for j in scen.robot_ids:
+        if j == victim:
+            continue
+        m = np.isin(run.truth_t[j], t) & (run.truth_t[j] >= int(t_kill * _NS))
+        closest[j] = float(np.linalg.norm(run.truth_p[j][m] - run.truth_p[victim][np.isin(t, run.truth_t[j][m])],
+                                          axis=1).min())
     print(f"chaos seed {seed}: agent {victim} killed at {t_kill:.2f} s, landed {t_down - t_kill:.1f} s later; "
-          f"others' shape RMS (cm) {({k: round(x * 100, 2) for k, x in rms.items()})}", file=sys.stderr)
+          f"others' shape RMS (cm) before {({k: round(x * 100, 2) for k, x in before.items()})}, after "
+          f"{({k: round(x * 100, 2) for k, x in after.items()})}; closest approach to its vehicle (m) "
+          f"{({k: round(x, 3) for k, x in closest.items()})}", file=sys.stderr)
     # Realtime on a shared 2-core host: 0.4-0.9 cm alone, up to 6.5 cm under a load average of 10
-    # (docs/deploy.md); the formation is kept, not broken.
-    assert max(rms.values()) < 0.15, rms
+    # (docs/deploy.md); the formation is kept until the failure. After it, the followers near the wreck's
+    # path give way to it (tens of cm: it may come down in a slot), so only safety is asserted there.
+    assert max(before.values()) < 0.15, before
+    assert all(d >= scen.min_separation_m for j, d in closest.items() if j != scen.leader_id), closest
+    survivors = {k: v for k, v in min_pair_distances(run, int(t_kill * _NS)).items() if victim not in k}
+    assert min(survivors.values()) >= scen.min_separation_m, survivors
     assert not summ["collisions"], summ["collisions"]
 
 

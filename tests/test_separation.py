@@ -17,7 +17,13 @@ from formflight.agent.core import AgentCore
 from formflight.agent.fsm import hold
 from formflight.agent.horizon import HorizonConfig, RecedingHorizonPlanner
 from formflight.agent.neighbours import NeighbourTable
-from formflight.agent.separation import Obstacle, SeparationConfig, SeparationInfeasible, obstacles_from
+from formflight.agent.separation import (
+    Obstacle,
+    SeparationConfig,
+    SeparationInfeasible,
+    failsafe_coast,
+    obstacles_from,
+)
 from formflight.wire.formation_change import FormationChange
 from formflight.wire.keys import Keys, parse_key
 from formflight.wire.messages import FormationChangeRequest, WireError
@@ -149,16 +155,75 @@ def test_no_separated_plan_raises_and_the_fallback_brakes_along_the_previous_pla
     assert np.all(np.diff(brake.evaluate(ts)[:, 0]) > -1e-3), "never backs up"
 
 
-def test_a_silent_neighbour_is_kept_away_from_with_a_growing_radius_then_forgotten():
+def test_a_silent_neighbour_becomes_its_failsafe_column_with_a_capped_radius_and_is_never_forgotten():
+    """Heard: its plan. Silent past silent_after_s: its plan with a growing radius (a lossy link) and its
+    failsafe column near term (it may be dead). Past dead_after_s: the column only, all samples; the radius
+    stops at silent_radius_max_m and the robot is never forgotten."""
     cfg = SeparationConfig()
     p = hold(0, [0.0, 0.0, 1.0, 0.0])
     heard = {2: (p, 0), 3: (p, 900_000_000)}
-    at = {t: {o.id: o.radius_m for o in obstacles_from(heard, int(t * S), cfg)} for t in (0.2, 1.0, 1.2, 1.3)}
-    assert at[0.2] == {2: 0.0, 3: 0.0}
-    assert at[1.0][2] == pytest.approx(cfg.silent_growth_mps * (1.0 - cfg.silent_after_s)) and at[1.0][3] == 0.0
-    assert at[1.2][2] == pytest.approx(0.2375)
-    assert 2 not in at[1.3], "a radius above silent_radius_max_m (0.25 m, 1.25 s after it was heard): forgotten"
-    assert obstacles_from(heard, int(1.0 * S), cfg, exclude=[3])[0].id == 2
+
+    def at(t):
+        out: dict = {}
+        for o in obstacles_from(heard, int(t * S), cfg):
+            out.setdefault(o.id, []).append((o.plan is p, round(o.radius_m, 6), o.floor_m, o.lookahead_s))
+        return out
+
+    r1 = round(cfg.silent_growth_mps * (1.0 - cfg.silent_after_s), 6)
+    assert at(0.2) == {2: [(True, 0.0, None, None)], 3: [(True, 0.0, None, None)]}
+    assert at(1.0) == {2: [(True, r1, None, None), (False, r1, cfg.ground_z_m, cfg.column_lookahead_s)],
+                       3: [(True, 0.0, None, None)]}
+    assert at(1.2) == {2: [(False, 0.2375, cfg.ground_z_m, None)],
+                       3: [(True, 0.0125, None, None), (False, 0.0125, cfg.ground_z_m, cfg.column_lookahead_s)]}
+    assert at(1.5)[3] == [(True, 0.0875, None, None), (False, 0.0875, cfg.ground_z_m, cfg.column_lookahead_s)]
+    assert at(30.0)[2] == [(False, cfg.silent_radius_max_m, cfg.ground_z_m, None)], "capped, never forgotten"
+    assert {o.id for o in obstacles_from(heard, int(1.0 * S), cfg, exclude=[3])} == {2}
+    cache: dict = {}
+    first = obstacles_from(heard, int(1.2 * S), cfg, predictions=cache)[0].plan
+    assert obstacles_from(heard, int(2.0 * S), cfg, predictions=cache)[0].plan is first, "built once"
+
+
+def test_the_failsafe_coast_is_the_model_it_states_and_lands():
+    """failsafe_coast against its closed form: level coast p0 + v0 τ (1 − e^(−Δ/τ)), the failsafe's
+    descent through its v_z loop down to the ground, continuous in position and velocity."""
+    cfg = SeparationConfig()
+    c = np.zeros((1, 4, 8))
+    c[0, :, 0] = [1.0, 2.0, 1.2, 0.3]
+    c[0, 0, 1], c[0, 2, 1] = 0.8, 0.4  # flying +x at 0.8 m/s, climbing at 0.4 m/s when it falls silent
+    last = PiecewisePolynomial(0, np.array([1.5]), c)
+    coast = failsafe_coast(last, 0, cfg)
+    t_f = int(cfg.silent_after_s * S)
+    assert coast.t0_ns == t_f
+    dt = np.linspace(0.0, 3.0, 61)
+    got = coast.evaluate(t_f + np.round(dt * S).astype(np.int64))
+    x0 = 1.0 + 0.8 * cfg.silent_after_s
+    np.testing.assert_allclose(got[:, 0], x0 + 0.8 * cfg.coast_tau_s * (1 - np.exp(-dt / cfg.coast_tau_s)), atol=1e-3)
+    r, k = cfg.descent_mps, cfg.descent_gain_per_s
+    z = 1.2 + 0.4 * cfg.silent_after_s - r * dt + (0.4 + r) * (1 - np.exp(-k * dt)) / k
+    np.testing.assert_allclose(got[:, 2], z, atol=1e-3)
+    np.testing.assert_allclose(got[:, [1, 3]], [[2.0, 0.3]] * len(dt), atol=1e-12)
+    end = coast.evaluate(coast.t_end_ns)
+    assert end[2] == pytest.approx(cfg.ground_z_m, abs=1e-9), "it comes down"
+    assert end[0] == pytest.approx(x0 + 0.8 * cfg.coast_tau_s, abs=0.02), "and stops after v0 τ"
+
+
+def test_a_column_is_kept_clear_of_beside_it_and_above_its_top_only():
+    """A robot level with a silent robot's column, or below it, is kept beside it (the plane is vertical:
+    no path under a descending vehicle); one well above its top may pass over."""
+    pl = _planner()
+    cfg = pl.separation.cfg
+    wreck = hold(0, [0.3, 0.0, 0.6, 0.0])  # a silent robot's predicted position, held
+    col = Obstacle(2, wreck, 0.1, floor_m=0.0)
+    for z0, beside in ((0.3, True), (1.0, True), (2.0, False)):  # asked to hover 0.3 m beside it
+        x_to = hold(0, [0.6, 0.0, z0, 0.0])
+        plan = pl.update(0, _at_rest([0.6 + 0.7, 0.0, z0, 0.0]), {1: x_to}, {1: 1.0}, {1: np.zeros(4)},
+                         obstacles=[col], own_id=3)
+        ps = plan.evaluate(np.round(pl.separation.tau_s * S).astype(np.int64))[:, :3]
+        horiz = np.linalg.norm(ps[:, :2] - [0.3, 0.0], axis=1)
+        if beside:
+            assert horiz.min() >= cfg.keep_m + 0.1 - 1e-6, (z0, horiz.min())
+        else:
+            assert horiz.min() < 0.4 and ps[:, 2].min() >= 0.6 + 0.1 + cfg.keep_m - 1e-6 - 0.05, (z0, ps[:, 2].min())
 
 
 def test_a_moving_shape_enters_eq7_with_its_derivatives():

@@ -181,13 +181,16 @@ class FormationConfig:
     min_separation_m: float | None = None  # None: 2 (arm + rotor radius) + 5 cm of the vehicle
     change: tuple[FormationChange, ...] = ()  # the shape schedule (wire/formation_change.py)
     # Separation in the horizon QP (docs/formation.md): plans keep min_separation_m + separation_margin_m
-    # from the neighbours' plans; a neighbour unheard for longer than silent_after_s is kept away from
-    # with a radius growing at silent_growth_mps, forgotten once that exceeds silent_radius_max_m.
+    # from the neighbours' plans; a neighbour unheard for longer than silent_after_s is kept clear of where
+    # its failsafe would fly its vehicle (a column to the ground: coasting at silent_coast_tau_s, descending
+    # at silent_descent_mps) with a radius growing at silent_growth_mps up to silent_radius_max_m.
     separation: bool = True
     separation_margin_m: float = 0.05
     silent_after_s: float = 0.25
     silent_growth_mps: float = 0.25
     silent_radius_max_m: float = 0.25
+    silent_coast_tau_s: float = 1.5
+    silent_descent_mps: float | None = None  # None: the firmware failsafe's as flown (0.34 m/s; docs/formation.md)
     # The robots whose plans a follower keeps clear of: those whose slot comes within this of its own at
     # some time of the schedule, besides the ones it hears (traffic flat in N; docs/formation.md).
     separation_range_m: float = 1.5
@@ -200,6 +203,9 @@ class FormationConfig:
         for k in ("separation_margin_m", "silent_after_s", "silent_growth_mps", "silent_radius_max_m"):
             if not getattr(self, k) >= 0:
                 raise ScenarioError(f"{p}.{k}: must be >= 0, got {getattr(self, k)}")
+        positive(f"{p}.silent_coast_tau_s", self.silent_coast_tau_s)
+        if self.silent_descent_mps is not None:
+            positive(f"{p}.silent_descent_mps", self.silent_descent_mps)
         positive(f"{p}.replan_hz", self.replan_hz)
         positive(f"{p}.failure_timeout_s", self.failure_timeout_s)
         one_of(f"{p}.listen", self.listen, ("auto", "netem", "direct"))

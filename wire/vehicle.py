@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VehicleParams", "FirmwareGains", "ROTOR_MODE_GAINS", "GRAVITY_MPS2", "mixer_matrix"]
+__all__ = ["VehicleParams", "FirmwareGains", "ROTOR_MODE_GAINS", "GRAVITY_MPS2", "mixer_matrix", "FAILSAFE_DESCENT_MPS",
+           "FAILSAFE_DESCENT_GAIN_PER_S"]
 
 GRAVITY_MPS2 = 9.81
 
@@ -100,3 +101,9 @@ class FirmwareGains:
 # attitude and filtered rates 5 ms old it keeps the firmware's former gains (ω_n = 15 rad/s, ζ = 1.05),
 # which that loop tolerates; the firmware's own 1 kHz gains (25 rad/s) diverge there (docs/control.md).
 ROTOR_MODE_GAINS = FirmwareGains(k_R=(450.0, 450.0, 72.0), k_Omega=(31.5, 31.5, 12.0), motor_comp_tau_s=None)
+
+# The firmware's command-timeout failsafe (world/firmware.py): level, descend at this speed (m/s, positive
+# down) through a proportional v_z loop of this gain (1/s). Here because the others' separation predicts where
+# a silent robot's vehicle goes (agent/separation.py) from the same figures the firmware flies.
+FAILSAFE_DESCENT_MPS = 0.5
+FAILSAFE_DESCENT_GAIN_PER_S = 3.0

@@ -37,7 +37,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from formflight.wire.geometry import quat_to_rot, yaw_rotation
-from formflight.wire.vehicle import GRAVITY_MPS2, FirmwareGains, VehicleParams, mixer_matrix
+from formflight.wire.vehicle import (
+    FAILSAFE_DESCENT_GAIN_PER_S,
+    FAILSAFE_DESCENT_MPS,
+    GRAVITY_MPS2,
+    FirmwareGains,
+    VehicleParams,
+    mixer_matrix,
+)
 
 __all__ = [
     "FirmwareConfig",
@@ -64,8 +71,8 @@ class FirmwareConfig:
     """
 
     cmd_timeout_s: float = 0.25
-    descent_rate_mps: float = 0.5
-    descent_gain_per_s: float = 3.0
+    descent_rate_mps: float = FAILSAFE_DESCENT_MPS
+    descent_gain_per_s: float = FAILSAFE_DESCENT_GAIN_PER_S
     idle_thrust_n: float = 1e-3
 
 
