@@ -49,6 +49,8 @@ _CLEAR_OF_GROUND_M = 0.15  # above its ground height a taking-off robot counts a
 # A wreck slides in its own ground effect as it comes down (0.15 m measured, docs/formation.md): the touchdown
 # keeps this much more from where its failsafe would bring it down than the separation keeps in flight.
 _TOUCHDOWN_MARGIN_M = 0.15
+# A leader goes back onto its course when its replan has converged this close (m, m/s): no step in its reference.
+_BACK_ON_COURSE = 0.002
 
 
 def command_path_delay_s(s: Scenario) -> float:
@@ -198,6 +200,16 @@ class AgentCore:
                                                  others=self.listens_to)
                 if self.separation is not None:
                     self.fsm.touchdown_keepouts = self._wreck_keepouts
+            elif self.separation is not None and self.has_vehicle and s.listening()[robot_id]:
+                # A flying leader keeps clear of a dead robot only (its course is the formation's reference;
+                # the followers keep clear of it): the same QP with its course as x_d, near robots' columns.
+                self.horizon = RecedingHorizonPlanner(hc)
+                self.replan_ns = int(round(_NS / f.replan_hz))
+                self.listens_to = list(s.listening()[robot_id])
+                self.neighbours = NeighbourTable(robot_id, {}, f.failure_timeout_s, others=self.listens_to)
+                self.fsm.touchdown_keepouts = self._wreck_keepouts
+        self._course = self.last_plan if self.is_leader else None  # the leader's minimum-snap course
+        self._avoiding = False  # the leader flies a replan around a dead robot, not its course
         self._changes_marked: set[tuple[int, str]] = set()  # (change, "start" | "end") events emitted
         self._pending_events: list[tuple[str, dict[str, Any]]] = []
         self._park_plan: PiecewisePolynomial | None = None  # a silent follower's transfer to its park point
@@ -212,13 +224,13 @@ class AgentCore:
     # -------------------------------------------------------------------------------- inputs
     def on_plan(self, sender: int, plan: PiecewisePolynomial, t_ns: int) -> None:
         """A neighbour's plan arrived (at fleet time ``t_ns``)."""
-        if not self.is_leader and sender in self.listens_to:
+        if sender in self.listens_to:
             self.neighbours.on_plan(sender, plan, t_ns)
 
     def silent_neighbours(self, t_ns: int) -> list[int]:
         """The robots this one keeps clear of that have sent no plan for ``silent_after_s``: the shell reads
         their mocap states for them (:meth:`on_seen`), and only for them."""
-        if self.separation is None or self.is_leader:
+        if self.separation is None or not self.listens_to:
             return []
         after = int(round(self.separation.silent_after_s * _NS))
         return [j for j, (_, heard) in self.neighbours.heard().items() if t_ns - heard > after]
@@ -260,9 +272,13 @@ class AgentCore:
     def _check_subscribed(self, sched: ShapeSchedule) -> None:
         """A run-time change may not need a plan some follower does not take: subscriptions follow the
         scenario's schedule and are fixed at start (Scenario.listening). Every robot checks every robot,
-        so all accept or all refuse."""
+        so all accept or all refuse. (A leader's robots taken are those it keeps clear of should they die:
+        the ones near its slot in the scenario's schedule; a run-time change does not move them.)"""
         taken, needed = self.s.listening(), self.s.listening(sched)
+        followers = {r.id for r in self.s.robot if r.role == "follower"}
         for i in sorted(needed):
+            if i not in followers:
+                continue
             missing = sorted(set(needed[i]) - set(taken[i]))
             if missing:
                 raise ScenarioError(f"formation/change: robot {i} would need the plans of {missing}, which it does "
@@ -282,6 +298,8 @@ class AgentCore:
         self._failures(t_ns, p, yaw, out)
         if not self.is_leader:
             self._follower(t_ns, out)
+        elif self.horizon is not None:
+            self._leader_clear(t_ns, out)
         ref_poly = self.fsm.update(t_ns, p, yaw, self.last_plan, self.start_point)
         for ev in self.fsm.pop_events():
             out.events.append(("phase", {"old": ev.old.value, "new": ev.new.value, "reason": ev.reason}))
@@ -447,6 +465,34 @@ class AgentCore:
             self.resume_pending = False
             self.fsm.resume_track(t_ns, "neighbours heard again", plan)
 
+    def _leader_clear(self, t_ns: int, out: TickOutput) -> None:
+        """A leader keeps clear of a dead robot (a silent one's failsafe column) and of nothing else: while
+        one comes within reach of its course it flies the horizon QP with its course as x_d (the followers
+        follow its replans), and back on the course once that QP is free and it has converged onto it."""
+        assert self.horizon is not None and self.separation is not None and self._course is not None
+        if (self.fsm.phase is not FlightPhase.TRACK or not self.track_start_ns <= t_ns < self.track_end_ns
+                or not self._is_due("replan", t_ns, self.replan_ns) or self.failed):
+            return
+        columns = [o for o in obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
+                                             seen=self._seen) if o.floor_m is not None]
+        if not columns and not self._avoiding:
+            return
+        src = self.last_plan if self.last_plan is not None and self.last_plan.covers(t_ns) else self._course
+        initial = src.derivatives(t_ns, 3)
+        plan = self._replan(t_ns, initial, {self.id: self._course}, {self.id: 1.0}, {self.id: np.zeros(4)}, out,
+                            obstacles=columns)
+        free = self.horizon.last_separation in ("free", "off")
+        if not self._avoiding and free:
+            return  # within reach of nothing: the course itself
+        off = np.abs(initial[:2, :3] - self._course.derivatives(t_ns, 1)[:, :3]).max()
+        if self._avoiding and free and off < _BACK_ON_COURSE:
+            self.last_plan, self._avoiding = self._course, False
+            out.events.append(("separation_leader", {"avoiding": False}))
+            return
+        if not self._avoiding:
+            out.events.append(("separation_leader", {"avoiding": True, "robots": sorted({o.id for o in columns})}))
+        self.last_plan, self._avoiding = plan, True
+
     def _shape_to(self, t_ns: int, weights) -> dict[int, np.ndarray]:
         """``{j: s_ij}`` for the replan at t_ns: constant vectors, or while a change moves the shape within
         the horizon, s_ij and its derivatives at the planner's sample times (eq. 7's derivative terms)."""
@@ -459,14 +505,17 @@ class AgentCore:
             return {j: sch.s_samples(self.id, j, times, k) for j in weights}
         return {j: sch.s(self.id, j, t_ns)[0] for j in weights}
 
-    def _replan(self, t_ns: int, initial: np.ndarray, plans, weights, shape_to, out: TickOutput) -> PiecewisePolynomial:
-        """One horizon QP with the separation rows; on infeasibility, brake along the previous plan."""
+    def _replan(self, t_ns: int, initial: np.ndarray, plans, weights, shape_to, out: TickOutput,
+                obstacles: list | None = None) -> PiecewisePolynomial:
+        """One horizon QP with the separation rows (``obstacles``: these, else every robot it keeps clear
+        of); on infeasibility, brake along the previous plan."""
         assert self.horizon is not None
         h = self.horizon
-        obstacles = []
-        if self.separation is not None:
-            obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
-                                   seen=self._seen)
+        if obstacles is None:
+            obstacles = []
+            if self.separation is not None:
+                obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
+                                           seen=self._seen)
         try:
             plan = h.update(t_ns, initial, plans, weights, shape_to, obstacles=obstacles, previous=self.last_plan,
                             own_id=self.id)

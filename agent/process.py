@@ -136,7 +136,7 @@ class _Agent:
         # The mocap states of the robots it keeps clear of, kept raw (the last few, nothing decoded, the loop
         # not woken) and read only when one falls silent: the lab's motion capture sees a dead robot too.
         self._seen_raw: dict[int, deque[Received]] = {}
-        if self.core.separation is not None and not self.core.is_leader:
+        if self.core.separation is not None:
             for j in self.core.listens_to:
                 if has_vehicle.get(j):
                     ring: deque[Received] = deque(maxlen=_SEEN_RING)

@@ -88,8 +88,8 @@ class SeparationConfig:
         silent_radius_max_m: ... up to this (m), where it stays (a silent robot is never forgotten).
         dead_after_s: silent this long, a neighbour is presumed dead (its vehicle flown by the failsafe;
             before, a lossy link: its last plan with the growing radius). The fleet's failure timeout.
-        column_lookahead_s: until then its failsafe column too, at the samples this far ahead only (s): near
-            enough to stop short of it, not so far that a live robot's lossy link brakes its neighbours.
+        column_lookahead_s: until then its failsafe column too, at the samples this far ahead only (s): the
+            clearance a robot has now is kept, while a live robot's lossy link brakes no one (docs/formation.md).
         seen_radius_m: the radius about a silent robot as the mocap saw it (m; its state's error and the
             failsafe's first moments), growing at ``silent_growth_mps`` with the sighting's age.
         exit_speed_mps: a robot already inside an obstacle's keep (it appeared or grew inside) is asked to
@@ -112,7 +112,7 @@ class SeparationConfig:
     silent_growth_mps: float = 0.25
     silent_radius_max_m: float = 0.25
     dead_after_s: float = 1.0
-    column_lookahead_s: float = 0.5
+    column_lookahead_s: float = 0.25
     seen_radius_m: float = 0.05
     exit_speed_mps: float = 0.5
     coast_tau_s: float = 1.5
@@ -228,6 +228,8 @@ def obstacles_from(plans: Mapping[int, tuple[PiecewisePolynomial, int]], t_ns: i
         alive = age <= cfg.dead_after_s  # presumed alive (a lossy link): about its last plan ...
         if alive:
             out.append(Obstacle(int(j), plan, radius))
+            if cfg.column_lookahead_s <= 0.0:
+                continue
         sj = seen.get(j) if seen is not None else None
         if sj is not None and sj[0] > heard_ns:  # seen on the mocap since: its failsafe from there
             coast = failsafe_coast_from(sj[0], sj[1], sj[2], cfg)

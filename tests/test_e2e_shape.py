@@ -153,7 +153,7 @@ def test_silent_robot_drifting_into_the_formation(children, tmp_path):
     """Robot 4 falls silent behind the formation and heads for a park point on the leader's path, through
     the 1.2 m gap between robots 2 and 3 (too narrow for it): it replans around their plans and presses
     into the gap, they keep clear of it where the mocap sees it (docs/formation.md), nobody touches.
-    Measured: 2-4 0.674 m, 3-4 0.667 m, and 0.635 m from the leader (which avoids no one)."""
+    Measured: 2-4 0.674 m, 3-4 0.667 m, and 0.635 m from the leader (which keeps clear of dead robots only)."""
     t_f = 4.0
     ov = [*COURSE, f"failure=[{{robot = 4, t_s = {t_f}, kind = \"silent\", park = [1.2, 0.0, 1.0]}}]"]
     out, proc = _start(children, tmp_path, "drift", ov)
@@ -178,9 +178,11 @@ def test_a_crashed_robots_vehicle_is_kept_clear_of_down_to_the_ground(children, 
     """Robot 2's process is killed in a turn (the chaos test's seed 1, in lockstep): its firmware failsafe
     levels the vehicle, which coasts 0.3-0.5 m toward robot 4's slot as it descends, and lands there. The
     followers keep clear of where that failsafe flies it (a column down to the ground, never forgotten) and
-    land clear of the wreck: no follower's centre comes within min_separation of it, through the landing.
-    Measured: robot 3 0.95 m, robot 4 0.86 m (on landing); without the prediction robot 4 hit it. The
-    leader avoids no one (docs/formation.md): it passes 0.50 m from it, without contact."""
+    land clear of the wreck; the leader turns off its course around it (the followers follow) and back: no
+    robot's centre comes within min_separation of it, through the landing. Measured: the leader 0.63 m,
+    robot 3 0.73 m, robot 4 0.74 m (the kill lands at the launcher's wall-clock reaction, so a few cm vary
+    between runs); without the prediction robot 4 hit it, without the leader's avoidance the leader passed
+    at 0.50 m. A replan that finds no separated plan (the leader, once, as the column appears) recovers."""
     t_kill = 9.8
     ov = ["leader.duration_s=8", f"failure=[{{robot = 2, t_s = {t_kill}, kind = \"crash\"}}]"]
     out, proc = _start(children, tmp_path, "crash", ov)
@@ -195,9 +197,11 @@ def test_a_crashed_robots_vehicle_is_kept_clear_of_down_to_the_ground(children, 
     print("crash: closest approach to robot 2's vehicle after the kill (m)",
           {k: round(v, 3) for k, v in closest.items()},
           file=sys.stderr)
-    assert min(closest[3], closest[4]) >= scen.min_separation_m, closest
+    assert min(closest.values()) >= scen.min_separation_m, closest
+    assert [e["details"]["robots"] for e in _events(run, "separation_leader") if e["details"]["avoiding"]] == [[2]]
     assert p2[-1, 2] < 0.06 and np.linalg.norm(p2[-1, :2] - p2[np.searchsorted(t2, t_kill * _NS), :2]) > 0.2, \
         "it came down, away from where it died"
     d = min_pair_distances(run)
     assert min(v for k, v in d.items() if 2 not in k) >= scen.min_separation_m, d
-    assert not _events(run, "separation_infeasible")
+    by = lambda kind: sorted(e["source"] for e in _events(run, kind))  # noqa: E731
+    assert by("separation_infeasible") == by("separation_recovered"), "every infeasible run recovered"

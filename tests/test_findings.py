@@ -122,8 +122,9 @@ def test_fig4_formation_past_3_mps_and_6_mps2(fleet):
 def test_fig6_shape_error_stays_flat_while_tracking_error_grows(fleet):
     """Fig. 6: the paper's course in 16 s and the figure-eight in 9 s merged, every robot-sample (the report's
     motion_samples): the slopes of the tracking error and of the shape error against planned speed and
-    acceleration. Measured: tracking 0.79 cm per m/s and 0.47 cm per m/s², shape 0.32 and 0.17 (ratios 0.40
-    and 0.35). The report's verdict "relatively constant" is a ratio below 0.5 (tighter than 1.5x here)."""
+    acceleration. Measured: tracking 0.79 cm per m/s and 0.47 cm per m/s², shape 0.37 and 0.20 (ratios 0.47
+    and 0.42; the same at the start of stop 17: the 0.40 and 0.35 written here before were older). The
+    report's verdict "relatively constant" is a ratio below 0.5 (tighter than 1.5x here)."""
     samples = [motion_samples(fleet(n)) for n in ("T16", "S9")]
     merged = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
     sl = motion_slopes(merged)

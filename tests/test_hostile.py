@@ -478,8 +478,8 @@ def _chaos(children, tmp_path, seed: int, sets=()) -> None:
     _flight_ok(run, scen, scen.leader.start_s + 2.0, scen.track_end_s, skip=(victim,))  # nobody falls
     before = _flight_ok(run, scen, scen.leader.start_s + 2.0, t_kill, skip=(victim,))
     after = _flight_ok(run, scen, t_kill, scen.track_end_s, skip=(victim,))
-    # The followers keep clear of the dead robot's vehicle (its failsafe's column, docs/formation.md) all the
-    # way down and on the ground; the leader avoids no one (it is the formation's reference).
+    # Everyone keeps clear of the dead robot's vehicle (its failsafe's column, docs/formation.md) all the
+    # way down and on the ground, the leader too.
     closest = {}
     for j in scen.robot_ids:
         if j == victim:
@@ -495,7 +495,7 @@ def _chaos(children, tmp_path, seed: int, sets=()) -> None:
     # (docs/deploy.md); the formation is kept until the failure. After it, the followers near the wreck's
     # path give way to it (tens of cm: it may come down in a slot), so only safety is asserted there.
     assert max(before.values()) < 0.15, before
-    assert all(d >= scen.min_separation_m for j, d in closest.items() if j != scen.leader_id), closest
+    assert min(closest.values()) >= scen.min_separation_m, closest
     survivors = {k: v for k, v in min_pair_distances(run, int(t_kill * _NS)).items() if victim not in k}
     assert min(survivors.values()) >= scen.min_separation_m, survivors
     assert not summ["collisions"], summ["collisions"]

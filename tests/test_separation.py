@@ -226,6 +226,22 @@ def test_a_column_is_kept_clear_of_beside_it_and_above_its_top_only():
             assert horiz.min() < 0.4 and ps[:, 2].min() >= 0.6 + 0.1 + cfg.keep_m - 1e-6 - 0.05, (z0, ps[:, 2].min())
 
 
+def test_a_robot_inside_a_keep_that_appeared_around_it_gets_a_way_out():
+    """An obstacle 0.4 m away (inside the 0.64 m keep: it appeared, or its radius grew): no SeparationInfeasible
+    and no brake in place, but a plan whose distance grows at exit_speed_mps up to the keep."""
+    pl = _planner()
+    cfg = pl.separation.cfg
+    wreck = Obstacle(2, hold(0, [0.4, 0.0, 1.0, 0.0]), 0.0, floor_m=0.0)
+    stay = hold(0, [0.0, 0.0, 1.0, 0.0])  # asked to hold where it is, inside the keep
+    plan = pl.update(0, _at_rest([0.0, 0.0, 1.0, 0.0]), {1: stay}, {1: 1.0}, {1: np.zeros(4)},
+                     obstacles=[wreck], own_id=3)
+    assert pl.last_separation == "constrained"
+    tau = pl.separation.tau_s
+    gap = np.linalg.norm(plan.evaluate(np.round(tau * S).astype(np.int64))[:, :2] - [0.4, 0.0], axis=1)
+    assert np.all(gap >= np.minimum(cfg.keep_m, 0.4 + cfg.exit_speed_mps * tau) - 1e-6), gap
+    assert gap[-1] >= cfg.keep_m - 1e-6 and gap[0] < cfg.keep_m, "out by the horizon's end, not at once"
+
+
 def test_a_moving_shape_enters_eq7_with_its_derivatives():
     """x_d⁽ʳ⁾ = x_j⁽ʳ⁾ − s_ij⁽ʳ⁾ at every sample while the shape moves (ShapeSchedule.s_samples)."""
     s = load_scenario("formation", [SWAP_CHANGE.replace("t_s = 4.0", "t_s = 0.5")])

@@ -558,7 +558,8 @@ class Scenario:
     def listening(self, schedule: ShapeSchedule | None = None) -> dict[int, tuple[int, ...]]:
         """``{i: robots whose plans i takes}``: every robot i has a weight on at some time of the formation's
         schedule (``ShapeSchedule.hears``) and, with separation on, every robot whose slot comes within
-        ``formation.separation_range_m`` of i's (``ShapeSchedule.near``); a leader takes none. What a robot
+        ``formation.separation_range_m`` of i's (``ShapeSchedule.near``); a leader with a vehicle takes only
+        the latter (it keeps clear of a dead robot only, docs/formation.md), a virtual one none. What a robot
         subscribes to (plans, done markers) and what its lockstep inputs wait for: traffic that follows the
         graph (issue 11). ``schedule``: another schedule than the scenario's (a run-time change's)."""
         return _listening(self, schedule)
@@ -884,4 +885,8 @@ def _listening(s: Scenario, sched: ShapeSchedule | None) -> dict[int, tuple[int,
         near = sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
         return sched.hears(i) | near
 
-    return {r.id: (() if r.role != "follower" else tuple(sorted(takes(r.id)))) for r in s.robot}
+    def near_only(i: int) -> tuple[int, ...]:  # a flying leader: only whom it must not hit if it dies
+        return tuple(sorted(sched.near(i, max(f.separation_range_m, s.min_separation_m)))) if f.separation else ()
+
+    return {r.id: (tuple(sorted(takes(r.id))) if r.role == "follower" else near_only(r.id) if r.has_vehicle else ())
+            for r in s.robot}
