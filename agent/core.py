@@ -17,6 +17,7 @@ replans its transfer to its park point around the others' plans.
 from __future__ import annotations
 
 import math
+from bisect import insort
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,7 +29,7 @@ from formflight.agent.minsnap import MinimumSnapPlanner, MinSnapOptions
 from formflight.agent.neighbours import NeighbourTable
 from formflight.agent.predictor import InnerLoopModel, PredictorConfig, StatePredictor
 from formflight.agent.se3 import (
-    FlatReference,
+    AttitudeCommand,
     PositionGains,
     SE3PositionController,
     attitude_error,
@@ -37,7 +38,7 @@ from formflight.agent.se3 import (
 from formflight.agent.separation import SeparationConfig, SeparationInfeasible, obstacles_from
 from formflight.wire.config import ScenarioError
 from formflight.wire.formation_change import FormationChange, ShapeSchedule
-from formflight.wire.geometry import quat_to_rot, wrap_angle, yaw_of
+from formflight.wire.geometry import quat_to_rot, wrap_angle
 from formflight.wire.poly import PiecewisePolynomial
 from formflight.wire.scenario import Scenario
 from formflight.wire.vehicle import ROTOR_MODE_GAINS, FirmwareGains, mixer_matrix
@@ -46,6 +47,44 @@ __all__ = ["AgentCore", "TickOutput", "StateEstimate", "command_path_delay_s"]
 
 _NS = 1_000_000_000
 _CLEAR_OF_GROUND_M = 0.15  # above its ground height a taking-off robot counts as airborne
+
+
+def _floats(x) -> list[float]:
+    """A 3- or 4-vector as a list of floats (the 100 Hz loop's currency)."""
+    return x.tolist() if isinstance(x, np.ndarray) else [float(c) for c in x]
+
+
+def _yaw(q) -> float:
+    """``wire.geometry.yaw_of`` of one quaternion [w, x, y, z] (Z-Y-X yaw), in floats."""
+    w, x, y, z = _floats(q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _thrust_axis_and_rate(q_d, w_d) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """b_d = R_d e3 and ḃ_d = R_d(Ω_d × e3) of a command (q_d [w, x, y, z], Ω_d body rad/s), with R_d
+    the normalised quaternion's rotation (``wire.geometry.quat_to_rot``), in floats."""
+    w, x, y, z = q_d
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    u0, u1 = w_d[1], -w_d[0]  # Ω_d × e3 = (Ω_y, −Ω_x, 0): the first two columns of R_d
+    return ((2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)),
+            ((1 - 2 * (y * y + z * z)) * u0 + 2 * (x * y - w * z) * u1,
+             2 * (x * y + w * z) * u0 + (1 - 2 * (x * x + z * z)) * u1,
+             2 * (x * z - w * y) * u0 + 2 * (y * z + w * x) * u1))
+
+
+def _percentile_us(ranked: list[float], q: float) -> float:
+    """``np.percentile(np.asarray(x) * 1e6, q)`` of the ascending list ``ranked`` (numpy's default, linear
+    method, with its float operations: the same number) without sorting at every status."""
+    n = len(ranked)
+    vi = (n - 1) * (q / 100)
+    if vi >= n - 1:
+        return ranked[-1] * 1e6
+    k = math.floor(vi)
+    g = vi - k
+    a, b = ranked[k] * 1e6, ranked[k + 1] * 1e6
+    d = b - a
+    return b - d * (1 - g) if g >= 0.5 else a + d * g
 
 
 def command_path_delay_s(s: Scenario) -> float:
@@ -149,6 +188,7 @@ class AgentCore:
             track_start_ns=self.track_start_ns, track_end_ns=self.track_end_ns,
             hover_s=sch.hover_s, land_s=sch.land_s))
         self.solve_s: list[float] = []
+        self._solve_sorted: list[float] = []  # solve_s sorted, for the status percentiles
         self.solve_cpu_s: list[float] = []  # the follower's QPs in CPU time (a loaded host preempts the wall clock)
         self.plan_seq = 0
         self.last_plan: PiecewisePolynomial | None = None  # the plan this robot tracks (and broadcasts)
@@ -253,7 +293,7 @@ class AgentCore:
         if est is None:  # virtual leader: no vehicle; it only plans and broadcasts
             p, yaw = self.start_point[:3], float(self.start_point[3])
         else:
-            p, yaw = est.p, yaw_of(est.q)
+            p, yaw = _floats(est.p), _yaw(est.q)
         out.events.extend(self._pending_events)
         self._pending_events.clear()
         self._mark_changes(t_ns, out)
@@ -266,26 +306,27 @@ class AgentCore:
         self._broadcast(t_ns, ref_poly if self.has_vehicle else self.last_plan, out)
         flying = self.fsm.phase not in (FlightPhase.IDLE, FlightPhase.LANDED)
         if est is not None and self.predictor is not None:
-            self._measure(est)
+            self._measure(est, p)
         if est is not None and flying:
             # State and plan at the instant this command reaches the vehicle (not the middle of its
             # 10 ms hold: with Ω_d fed forward the firmware already leads R_d through the hold, and the
             # middle measured 2x worse on the speed course, docs/control.md).
+            # (In plain floats: on 3-vectors a numpy call costs more than its arithmetic, docs/performance.md.)
             t_act = t_ns + self.cmd_delay_ns if self.predictor is not None else t_ns
-            ref = FlatReference.from_derivatives(ref_poly.derivatives(t_act, 4))
+            ref = ref_poly.derivatives_list(t_act, 4)  # the rows of FlatReference.from_derivatives
             if self.predictor is not None:
-                pred = self.predictor.predict(t_act)
-                cmd = self.controller.update(pred.p, pred.v, est.q, est.w, ref, disturbance=pred.d,
-                                             thrust_axis=pred.b3, acceleration=pred.a,
-                                             effectiveness=pred.effectiveness)
-                R_d = quat_to_rot(cmd.q_d)
+                pp, pv, pa, pd, kappa, b3 = self.predictor.predict_floats(t_act)
+                thrust, q_d, w_d = self.controller.update_floats(pp, pv, est.q, ref, disturbance=pd, thrust_axis=b3,
+                                                                 acceleration=pa, effectiveness=kappa)
                 # b_d = R_d e3 and its rate R_d(Ω_d × e3), as the firmware will track them.
-                self.predictor.command(t_act, cmd.thrust_n, R_d[:, 2], R_d @ np.array([cmd.w_d[1], -cmd.w_d[0], 0.0]))
+                b_d, bdot_d = _thrust_axis_and_rate(q_d, w_d)
+                self.predictor.command(t_act, thrust, b_d, bdot_d)
             else:
-                cmd = self.controller.update(est.p, est.v, est.q, est.w, ref)
+                thrust, q_d, w_d = self.controller.update_floats(p, _floats(est.v), est.q, ref)
             if self.s.control.mode == "attitude":
-                out.mode, out.thrust_n, out.q_d, out.w_d = "attitude", cmd.thrust_n, cmd.q_d, cmd.w_d
+                out.mode, out.thrust_n, out.q_d, out.w_d = "attitude", thrust, np.array(q_d), np.array(w_d)
             else:
+                cmd = AttitudeCommand(thrust_n=thrust, q_d=np.array(q_d), w_d=np.array(w_d))
                 out.mode, out.f = "rotor", self._rotor_thrusts(est, cmd)
         elif self.predictor is not None:
             self.predictor.command(t_ns + self.cmd_delay_ns, 0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
@@ -306,18 +347,18 @@ class AgentCore:
         if self.transmitting and in_force is not None and (due or in_force is not self._published):
             out.plan = self._published = in_force
 
-    def _measure(self, est: StateEstimate) -> None:
-        """Hand the predictor this tick's sample, stamped with when it was taken."""
+    def _measure(self, est: StateEstimate, p: list[float]) -> None:
+        """Hand the predictor this tick's sample (``p``: est.p as floats), stamped with when it was taken."""
         assert self.predictor is not None
         phase = self.fsm.phase
         if phase is FlightPhase.IDLE:
-            self.ground_z = float(est.p[2])
+            self.ground_z = p[2]
         # Airborne once clear of the floor (the floor's push is no disturbance to learn); while
         # landing the estimate is held (ground effect near the floor, then the floor itself).
-        clear = not math.isfinite(self.ground_z) or est.p[2] - self.ground_z > _CLEAR_OF_GROUND_M
+        clear = not math.isfinite(self.ground_z) or p[2] - self.ground_z > _CLEAR_OF_GROUND_M
         airborne = phase not in (FlightPhase.IDLE, FlightPhase.LANDED) and (phase is not FlightPhase.TAKEOFF or clear)
         t_meas = (est.measured_ns if est.measured_ns is not None else est.t_ns) - self.state_latency_ns
-        self.predictor.measure(t_meas, est.p, est.v, airborne=airborne, integrate=phase is not FlightPhase.LAND)
+        self.predictor.measure(t_meas, p, est.v, airborne=airborne, integrate=phase is not FlightPhase.LAND)
 
     def _is_due(self, what: str, t_ns: int, period_ns: int) -> bool:
         """True once per period, at the first tick at or after the due time (on the period's grid)."""
@@ -470,7 +511,10 @@ class AgentCore:
             st["weights"] = dict(self.neighbours.weights)
             st["ages"] = {j: min(a, 1e6) for j, a in self.neighbours.ages(t_ns).items()}
         if self.solve_s:
-            p50, p99 = np.percentile(np.asarray(self.solve_s) * 1e6, (50, 99)).tolist()
+            ranked = self._solve_sorted  # solve_s in ascending order, brought up to date (solve_s only grows)
+            for x in self.solve_s[len(ranked):]:
+                insort(ranked, x)
+            p50, p99 = _percentile_us(ranked, 50), _percentile_us(ranked, 99)
             st["figures"] = {"solve_us_p50": p50, "solve_us_p99": p99, "solves": float(len(self.solve_s))}
         if self.separation is not None and not self.is_leader:
             st["figures"].update({f"separation_{k}": float(v) for k, v in self.separation_counts.items()})

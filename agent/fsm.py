@@ -78,6 +78,9 @@ class FlightPhase(Enum):
     LANDED = "landed"
 
 
+_N_PHASES = len(FlightPhase)
+
+
 @dataclass(frozen=True)
 class PhaseEvent:
     """A phase switch at fleet time ``t_ns`` (ns)."""
@@ -247,8 +250,9 @@ class FlightStateMachine:
         t_ns = int(t_ns)
         if self._phase is FlightPhase.IDLE or self._ref is None:
             self._ref = hold(t_ns, np.append(np.asarray(p, dtype=float), yaw))
-        for _ in range(len(FlightPhase)):  # transitions may cascade within one tick
-            if not self._step(t_ns, np.asarray(p, dtype=float), float(yaw), track_plan, start_point):
+        yaw = float(yaw)
+        for _ in range(_N_PHASES):  # transitions may cascade within one tick
+            if not self._step(t_ns, p, yaw, track_plan, start_point):  # (p is read only on takeoff)
                 break
         if self._phase is FlightPhase.TRACK and track_plan is not None:
             self._ref = self._last_plan = track_plan
@@ -351,6 +355,7 @@ class FlightStateMachine:
                 alt = float(start_point[2])
             else:
                 alt = _DEFAULT_ALTITUDE_M
+            p = np.asarray(p, dtype=float)
             x_from = np.array([p[0], p[1], p[2], yaw])
             x_to = np.array([p[0], p[1], alt, yaw])
             self._ref = smooth_transfer(t_ns, s.takeoff_s, x_from, x_to)

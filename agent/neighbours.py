@@ -76,6 +76,7 @@ class NeighbourTable:
         self._ever_heard: set[int] = set()
         self._isolated = False
         self._weights: dict[int, float] = {}
+        self._weights_row: Mapping[int, float] | None = None  # the nominal row _weights were computed from
         self._distrusted: dict[int, int] = {}  # neighbour -> the time it was distrusted at
         self._newly_distrusted: list[int] = []
 
@@ -112,6 +113,8 @@ class NeighbourTable:
         """Re-evaluate liveness at ``t_ns``; returns the events, in neighbour-id order then table events."""
         t_ns = int(t_ns)
         alive = {j for j, h in self._heard_ns.items() if t_ns - h <= self._timeout_ns and j not in self._distrusted}
+        if alive == self._alive and not self._newly_distrusted and self.nominal_row is self._weights_row:
+            return []  # nothing moved since the last update (its result is a fixed point): every tick but a few
         changes: list[tuple[str, int | None]] = []
         for j in sorted(alive - self._alive):
             changes.append(("heard" if j not in self._ever_heard else "regained", j))
@@ -128,6 +131,7 @@ class NeighbourTable:
         self._ever_heard |= alive
         self._alive = alive
         self._weights = renormalise_row(self.nominal_row, alive)
+        self._weights_row = self.nominal_row
         return [NeighbourEvent(t_ns, kind, j, dict(self._weights)) for kind, j in changes]
 
     def set_row(self, nominal_row: Mapping[int, float]) -> None:

@@ -226,42 +226,75 @@ class ActuationHistory:
     def command(self, t_act_ns: int, thrust_n: float, b_d, bdot_d) -> None:
         """Queue a command: thrust f_d (N), b_d = R_d e3, ḃ_d = R_d(Ω_d × e3) (world frame), from t_act."""
         t_ms = -(-int(t_act_ns) // _MS)  # acts from the first model step at or after t_act
-        item = (max(t_ms, self._now_ms), float(thrust_n), tuple(float(x) for x in b_d),
-                tuple(float(x) for x in bdot_d))
+        item = (max(t_ms, self._now_ms), float(thrust_n), (float(b_d[0]), float(b_d[1]), float(b_d[2])),
+                (float(bdot_d[0]), float(bdot_d[1]), float(bdot_d[2])))
         if self._queue and item[0] < self._queue[-1][0]:  # a shorter delay than before: keep time order
             self._queue = [c for c in self._queue if c[0] < item[0]]
         self._queue.append(item)
 
     def advance(self, t_ns: int) -> None:
         """Step the model (1 ms steps) until its time reaches ``t_ns`` (to the nearest ms)."""
-        end_ms = _to_ms(t_ns)
+        end_ms = (int(t_ns) + _MS // 2) // _MS  # _to_ms
+        now = self._now_ms
+        if now >= end_ms:
+            return
         m = self.model
         w2, c, dt, dec = m.omega2_rad_s2, m.damping_per_s, self._dt, self._decay
         gain = 1.0 - dec
         inv_m = 1.0 / m.mass_kg
-        b, bd, al = self.b, self.bd, self.al
-        V, P = self._V, self._P
-        q = self._queue
-        while self._now_ms < end_ms:
-            while q and q[0][0] <= self._now_ms:
-                self._cmd = q.pop(0)[1:]
-            f_d, b_d, bdot_d = self._cmd
+        hdt2 = 0.5 * dt * dt
+        # Unrolled per axis in local floats (the 100 Hz loop runs ~10 of these steps a tick).
+        f = self.f
+        b0, b1, b2 = self.b
+        bd0, bd1, bd2 = self.bd
+        al0, al1, al2 = self.al
+        V0, V1, V2 = self._V
+        P0, P1, P2 = self._P
+        q, ring, cap = self._queue, self._ring, self._cap
+        f_d, (x0, x1, x2), (y0, y1, y2) = self._cmd
+        nxt = q[0][0] if q else end_ms  # when the next queued command acts
+        i = now % cap
+        sqrt = math.sqrt
+        while now < end_ms:
+            if now >= nxt:
+                while q and q[0][0] <= now:
+                    self._cmd = q.pop(0)[1:]
+                f_d, (x0, x1, x2), (y0, y1, y2) = self._cmd
+                nxt = q[0][0] if q else end_ms
             # The firmware's step: moments from the current state, through the motor lag, then the
             # body integrates (semi-implicit, as MuJoCo does).
-            self.f = dec * self.f + gain * f_d
-            for k in range(3):
-                u = w2 * (b_d[k] - b[k]) + c * (bdot_d[k] - bd[k])
-                al[k] = dec * al[k] + gain * u
-                bd[k] += dt * al[k]
-                b[k] += dt * bd[k]
-            nb = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-            s = self.f * inv_m / nb
-            a = (s * b[0], s * b[1], s * b[2])
-            for k in range(3):
-                P[k] += dt * V[k] + 0.5 * dt * dt * a[k]
-                V[k] += dt * a[k]
-            self._now_ms += 1
-            self._ring[self._now_ms % self._cap] = (V[0], V[1], V[2], P[0], P[1], P[2])
+            f = dec * f + gain * f_d
+            al0 = dec * al0 + gain * (w2 * (x0 - b0) + c * (y0 - bd0))
+            al1 = dec * al1 + gain * (w2 * (x1 - b1) + c * (y1 - bd1))
+            al2 = dec * al2 + gain * (w2 * (x2 - b2) + c * (y2 - bd2))
+            bd0 += dt * al0
+            bd1 += dt * al1
+            bd2 += dt * al2
+            b0 += dt * bd0
+            b1 += dt * bd1
+            b2 += dt * bd2
+            s = f * inv_m / sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+            a0 = s * b0
+            a1 = s * b1
+            a2 = s * b2
+            P0 += dt * V0 + hdt2 * a0
+            P1 += dt * V1 + hdt2 * a1
+            P2 += dt * V2 + hdt2 * a2
+            V0 += dt * a0
+            V1 += dt * a1
+            V2 += dt * a2
+            now += 1
+            i += 1
+            if i == cap:
+                i = 0
+            ring[i] = (V0, V1, V2, P0, P1, P2)  # the record of instant `now` (ring index now % cap)
+        self._now_ms = now
+        self.f = f
+        self.b = [b0, b1, b2]
+        self.bd = [bd0, bd1, bd2]
+        self.al = [al0, al1, al2]
+        self._V = [V0, V1, V2]
+        self._P = [P0, P1, P2]
 
     def specific_thrust(self) -> tuple[float, float, float]:
         """The model's thrust per unit mass F/m now (m/s²)."""
@@ -336,17 +369,30 @@ class StatePredictor:
         """(p, v) at t2 from (p, v) at t1 with κ̂, d̂ held; also the model's F_z/m integrated over the
         interval per second (the vertical channel's input gain for κ)."""
         h = self.history
-        r1, r2 = h.at(t1), h.at(t2)
+        # ActuationHistory.record_ms and .at of both times, inline (twice a tick).
+        now = h._now_ms
+        oldest = max(h._t0_ms, now - h._cap + 2)
+        m1 = min(max((int(t1) + _MS // 2) // _MS, oldest), now)
+        m2 = min(max((int(t2) + _MS // 2) // _MS, oldest), now)
+        ring, cap = h._ring, h._cap
+        r1, r2 = ring[m1 % cap], ring[m2 % cap]
+        assert r1 is not None and r2 is not None
         # Δ between the two records, not the two times: the cumulative integrals are large (A₁ ≈ g t),
         # so A₁(t₁)·Δ must use exactly the span the records differ by (a 0.3 ms slip was 3 cm in z).
-        dt = (h.record_ms(t2) - h.record_ms(t1)) * 1e-3
-        kap, d, D = self.kappa, self.d, self.drag
+        dt = (m2 - m1) * 1e-3
+        kap, (d0, d1, d2), (D0, D1, D2) = self.kappa, self.d, self.drag
+        p0, p1, p2 = p
+        v0, v1, v2 = v
         # The drag −D v is taken at the interval's start velocity (the intervals are 10-60 ms).
-        g = (d[0] - D[0] * v[0], d[1] - D[1] * v[1], d[2] - D[2] * v[2] - GRAVITY_MPS2)
-        p2 = [p[k] + v[k] * dt + kap * (r2[3 + k] - r1[3 + k] - r1[k] * dt) + 0.5 * g[k] * dt * dt for k in range(3)]
-        v2 = [v[k] + kap * (r2[k] - r1[k]) + g[k] * dt for k in range(3)]
-        fz = (r2[2] - r1[2]) / dt if dt > 0 else self.history.specific_thrust()[2]
-        return p2, v2, fz
+        g0, g1, g2 = d0 - D0 * v0, d1 - D1 * v1, d2 - D2 * v2 - GRAVITY_MPS2
+        A0, A1, A2, B0, B1, B2 = r1
+        a0, a1, a2, c0, c1, c2 = r2
+        pp = [p0 + v0 * dt + kap * (c0 - B0 - A0 * dt) + 0.5 * g0 * dt * dt,
+              p1 + v1 * dt + kap * (c1 - B1 - A1 * dt) + 0.5 * g1 * dt * dt,
+              p2 + v2 * dt + kap * (c2 - B2 - A2 * dt) + 0.5 * g2 * dt * dt]
+        vp = [v0 + kap * (a0 - A0) + g0 * dt, v1 + kap * (a1 - A1) + g1 * dt, v2 + kap * (a2 - A2) + g2 * dt]
+        fz = (a2 - A2) / dt if dt > 0 else h.specific_thrust()[2]
+        return pp, vp, fz
 
     def measure(self, t_meas_ns: int, p, v=None, airborne: bool = True, integrate: bool = True) -> bool:
         """A position sample taken at ``t_meas_ns`` (and the mocap velocity, used only to initialise).
@@ -359,33 +405,36 @@ class StatePredictor:
         if self._t_obs is not None and t_meas_ns <= self._t_obs:
             return False
         self.history.advance(max(t_meas_ns, self.history.now_ns))
-        pm = [float(x) for x in p]
+        pm = p.tolist() if isinstance(p, np.ndarray) else [float(x) for x in p]
         if self._t_obs is None or not airborne:
             self._init(t_meas_ns, pm, v)
             return True
-        pp, vp, fz = self._propagate(self._t_obs, t_meas_ns, self.p, self.v)
-        e = [pm[k] - pp[k] for k in range(3)]
-        if max(abs(x) for x in e) > self.config.reset_m:
+        (pp0, pp1, pp2), (vp0, vp1, vp2), fz = self._propagate(self._t_obs, t_meas_ns, self.p, self.v)
+        e0, e1, e2 = pm[0] - pp0, pm[1] - pp1, pm[2] - pp2
+        cfg = self.config
+        if max(abs(e0), abs(e1), abs(e2)) > cfg.reset_m:
             self.resets += 1
             self._init(t_meas_ns, pm, v)
             return True
         lp, lv, ld = self.gains
-        self.p = [pp[k] + lp * e[k] for k in range(3)]
-        self.v = [vp[k] + lv * e[k] for k in range(3)]
+        self.p = [pp0 + lp * e0, pp1 + lp * e1, pp2 + lp * e2]
+        self.v = v_ = [vp0 + lv * e0, vp1 + lv * e1, vp2 + lv * e2]
         if integrate:
-            dmax = self.config.disturbance_max_mps2
-            self.d = [min(max(self.d[k] + ld * e[k], -dmax), dmax) for k in range(2)] + [0.0]
+            dmax = cfg.disturbance_max_mps2
+            d = self.d
+            self.d = [min(max(d[0] + ld * e0, -dmax), dmax), min(max(d[1] + ld * e1, -dmax), dmax), 0.0]
             lifting = fz > 0.5 * GRAVITY_MPS2
             if lifting:  # the vertical channel's input gain δκ·F_z/m: learn κ only when lifting
-                lo, hi = self.config.effectiveness_range
-                self.kappa = min(max(self.kappa + ld * e[2] / fz, lo), hi)
-            rate, v0, dmx = self.config.drag_rate, _DRAG_V0_MPS, self.config.drag_max_per_s
+                lo, hi = cfg.effectiveness_range
+                self.kappa = min(max(self.kappa + ld * e2 / fz, lo), hi)
+            rate, w0, dmx = cfg.drag_rate, _DRAG_V0_MPS, cfg.drag_max_per_s
             if rate > 0.0:
                 # The velocity-correlated part of the integral's correction goes into the drag D
                 # (normalised LMS): with −D v modelled, the integral is left the slow part only.
+                D, e = self.drag, (e0, e1, e2)
                 for k in range(3 if lifting else 2):
-                    vk = self.v[k]
-                    self.drag[k] = min(max(self.drag[k] - rate * ld * e[k] * vk / (vk * vk + v0 * v0), 0.0), dmx)
+                    vk = v_[k]
+                    D[k] = min(max(D[k] - rate * ld * e[k] * vk / (vk * vk + w0 * w0), 0.0), dmx)
         self._t_obs = t_meas_ns
         return True
 
@@ -396,18 +445,26 @@ class StatePredictor:
 
     def predict(self, t_ns: int) -> Prediction:
         """The state at ``t_ns`` (≥ the last sample's time) from the estimate and the commands sent."""
+        p, v, acc, dist, kap, b3 = self.predict_floats(t_ns)
+        return Prediction(t_ns=int(t_ns), p=np.array(p), v=np.array(v), a=np.array(acc), d=np.array(dist),
+                          effectiveness=kap, b3=np.array(b3))
+
+    def predict_floats(self, t_ns: int) -> tuple[list[float], list[float], tuple[float, float, float],
+                                                 tuple[float, float, float], float, tuple[float, float, float]]:
+        """:meth:`predict` as plain floats (the 100 Hz loop): (p, v, a, d, κ̂, b3), the same numbers."""
         if self._t_obs is None:
             raise RuntimeError("no sample yet")
         t_ns = int(t_ns)
         h = self.history
         h.advance(max(t_ns, h.now_ns))
         p, v, _ = self._propagate(self._t_obs, t_ns, self.p, self.v)
-        a = h.specific_thrust()
-        kap, D = self.kappa, self.drag
-        dist = np.array([self.d[k] - D[k] * v[k] for k in range(3)])  # at the predicted velocity
-        acc = np.array([kap * a[0], kap * a[1], kap * a[2] - GRAVITY_MPS2]) + dist
-        return Prediction(t_ns=t_ns, p=np.array(p), v=np.array(v), a=acc, d=dist, effectiveness=kap,
-                          b3=np.array(h.thrust_axis()))
+        b0, b1, b2 = h.b  # ActuationHistory.specific_thrust and .thrust_axis, sharing ‖b‖
+        nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+        sp = h.f / (h.model.mass_kg * nb)
+        kap, (d0, d1, d2), (D0, D1, D2) = self.kappa, self.d, self.drag
+        dist = (d0 - D0 * v[0], d1 - D1 * v[1], d2 - D2 * v[2])  # at the predicted velocity
+        acc = (kap * (sp * b0) + dist[0], kap * (sp * b1) + dist[1], kap * (sp * b2) - GRAVITY_MPS2 + dist[2])
+        return p, v, acc, dist, kap, (b0 / nb, b1 / nb, b2 / nb)
 
     def command(self, t_act_ns: int, thrust_n: float, b_d, bdot_d) -> None:
         """Record the command just sent: it acts from ``t_act_ns`` (see :meth:`ActuationHistory.command`)."""

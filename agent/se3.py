@@ -392,7 +392,7 @@ class SE3PositionController:
         self._f_max = (
             self.gains.thrust_max_n if self.gains.thrust_max_n is not None else 4.0 * params.thrust_max_n
         )
-        self.last_force_n = np.zeros(3)  # F_des of the last update (after saturation), for logging
+        self._last_force = (0.0, 0.0, 0.0)  # F_des of the last update (after saturation): last_force_n
         self.tilt_limited = False  # whether the last update hit max_tilt_rad
         self.thrust_limited = False  # whether the last update hit the thrust limit
 
@@ -413,19 +413,49 @@ class SE3PositionController:
             effectiveness: κ̂, the estimated thrust per unit of commanded thrust per unit of the
                 model's mass (mass, k_F, battery errors); F_des is divided by it.
         """
+        f, q_d, w_d = self._loop(
+            _floats3(p), _floats3(v), q, _floats3(ref.position), _floats3(ref.velocity), _floats3(ref.acceleration),
+            _floats3(ref.jerk), _floats3(ref.snap), float(ref.yaw), float(ref.yaw_rate),
+            None if disturbance is None else _floats3(disturbance),
+            None if thrust_axis is None else _floats3(thrust_axis),
+            None if acceleration is None else _floats3(acceleration), effectiveness)
+        return AttitudeCommand(thrust_n=f, q_d=np.array(q_d), w_d=np.array(w_d))
+
+    def update_floats(
+        self, p, v, q, derivatives, disturbance=None, thrust_axis=None, acceleration=None, effectiveness: float = 1.0,
+    ) -> tuple[float, list[float], list[float]]:
+        """:meth:`update` in plain floats (the agent's 100 Hz loop): the same numbers, no arrays.
+
+        ``derivatives`` are the reference's rows of derivative orders 0..4 (at least 0..3) over the axes
+        (x, y, z, ψ), as ``PiecewisePolynomial.derivatives_list(t_ns, 4)`` gives them (the rows of
+        :meth:`FlatReference.from_derivatives`); p, v, the disturbance, thrust axis and acceleration are
+        float triples. Returns (thrust f (N), q_d [w, x, y, z], Ω_d (rad/s)).
+        """
+        r0, r1, r2, r3 = derivatives[0], derivatives[1], derivatives[2], derivatives[3]
+        snap = derivatives[4][:3] if len(derivatives) > 4 else (0.0, 0.0, 0.0)
+        return self._loop(p, v, q, r0[:3], r1[:3], r2[:3], r3[:3], snap, float(r0[3]), float(r1[3]),
+                          disturbance, thrust_axis, acceleration, effectiveness)
+
+    @property
+    def last_force_n(self) -> np.ndarray:
+        """F_des of the last update (after saturation, N), for logging."""
+        return np.array(self._last_force)
+
+    def _loop(self, p, v, q, ref_p, ref_v, ref_a, ref_j, ref_s, yaw: float, yaw_rate: float,
+              disturbance, thrust_axis, acceleration, effectiveness: float) -> tuple[float, list[float], list[float]]:
+        """Eq. (2) with its additions (the class docstring), on floats: (f, q_d, Ω_d)."""
         m = self._m
         (kr0, kr1, kr2), (kv0, kv1, kv2) = self._kr_l, self._kv_l
-        p0, p1, p2 = _floats3(p)
-        v0, v1, v2 = _floats3(v)
-        rp0, rp1, rp2 = _floats3(ref.position)
-        rv0, rv1, rv2 = _floats3(ref.velocity)
+        p0, p1, p2 = p
+        v0, v1, v2 = v
+        rp0, rp1, rp2 = ref_p
+        rv0, rv1, rv2 = ref_v
         if self.inner is not None:
-            P0, P1, P2 = _lead_force_f(_floats3(ref.acceleration), _floats3(ref.jerk), _floats3(ref.snap), m,
-                                       self.inner.motor_tau_s, self.inner.omega2_rad_s2)
+            P0, P1, P2 = _lead_force_f(ref_a, ref_j, ref_s, m, self.inner.motor_tau_s, self.inner.omega2_rad_s2)
         else:
-            a0, a1, a2 = _floats3(ref.acceleration)
+            a0, a1, a2 = ref_a
             P0, P1, P2 = m * a0, m * a1, m * (a2 + GRAVITY_MPS2)
-        d0, d1, d2 = (0.0, 0.0, 0.0) if disturbance is None else _floats3(disturbance)
+        d0, d1, d2 = (0.0, 0.0, 0.0) if disturbance is None else disturbance
         # F_des = −k_r e_r − k_v e_v + m g e3 + m r̈_d (eq. 2), minus the disturbance m d̂
         F0 = -kr0 * (p0 - rp0) - kv0 * (v0 - rv0) + P0 - m * d0
         F1 = -kr1 * (p1 - rp1) - kv1 * (v1 - rv1) + P1 - m * d1
@@ -437,12 +467,11 @@ class SE3PositionController:
         (F0, F1, F2), limited, mag_limited = _saturate_f(F0, F1, F2, self._cos_max, self._sin_max, self._f_max)
         n = math.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
         r3 = (F0 / n, F1 / n, F2 / n) if n > _EPS else (0.0, 0.0, 1.0)
-        yaw = float(ref.yaw)
         r1, r2, r3 = _desired_rotation_f(r3, yaw)
         # f = F_des · R e3 with the vehicle's attitude when the command acts (eq. 2), within range.
         # (The rate feed-forward below is per unit of the model's mass, so m/‖F_des‖ carries κ̂ too.)
         if thrust_axis is not None:
-            b0, b1, b2 = _floats3(thrust_axis)
+            b0, b1, b2 = thrust_axis
         else:
             qw, qx, qy, qz = _floats3(q) if isinstance(q, np.ndarray) else (float(c) for c in q)
             nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
@@ -451,19 +480,19 @@ class SE3PositionController:
             b0, b1, b2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
         f = F0 * b0 + F1 * b1 + F2 * b2
         f = min(max(f, self.gains.thrust_min_n), self._f_max)
-        jerk = _floats3(ref.jerk)
+        jerk = ref_j
         beta = self.gains.rate_feedback
         if beta > 0.0 and acceleration is not None:
             # d/dt of the feedback per unit mass: −K_p (v − v_d) − K_v (a − a_d), a fraction β of it.
             e0, e1, e2 = v0 - rv0, v1 - rv1, v2 - rv2
-            (c0, c1, c2), (r0, rr1, rr2) = _floats3(acceleration), _floats3(ref.acceleration)
+            (c0, c1, c2), (ra0, ra1, ra2) = acceleration, ref_a
             k = beta / m
-            jerk = [jerk[0] - k * (kr0 * e0 + kv0 * (c0 - r0)), jerk[1] - k * (kr1 * e1 + kv1 * (c1 - rr1)),
-                    jerk[2] - k * (kr2 * e2 + kv2 * (c2 - rr2))]
+            jerk = [jerk[0] - k * (kr0 * e0 + kv0 * (c0 - ra0)), jerk[1] - k * (kr1 * e1 + kv1 * (c1 - ra1)),
+                    jerk[2] - k * (kr2 * e2 + kv2 * (c2 - ra2))]
         # The rate feed-forward belongs to the unsaturated direction; a limited one does not follow it.
-        w_d = _body_rate_f(r1, r2, r3, norm_des, jerk, yaw, float(ref.yaw_rate), m, not (limited or mag_limited))
-        self.last_force_n = np.array([F0, F1, F2])
+        w_d = _body_rate_f(r1, r2, r3, norm_des, jerk, yaw, yaw_rate, m, not (limited or mag_limited))
+        self._last_force = (F0, F1, F2)
         self.tilt_limited = limited
         self.thrust_limited = mag_limited
         q_d = rot_to_quat_scalars(r1[0], r2[0], r3[0], r1[1], r2[1], r3[1], r1[2], r2[2], r3[2])
-        return AttitudeCommand(thrust_n=f, q_d=np.array(q_d), w_d=np.array(w_d))
+        return f, q_d, w_d

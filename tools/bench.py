@@ -2,7 +2,8 @@
 
 Figures: minimum-snap solve for the 8-keyframe course (equality-only and bounded) and for 1 000
 keyframes (banded); the formation QP (and with the separation rows: inactive, and solved by PIQP;
-docs/formation.md); one SE(3) control step and one predictor + SE(3) tick; world step per vehicle at
+docs/formation.md); one SE(3) control step, one predictor + SE(3) tick, and every AgentCore tick of a
+4-robot grid flown in process (``agent_tick``: the agent's control path, CPU per tick); world step per vehicle at
 N = 1, 4, 16, 64 with the "ideal" and the "lab" plant (CPU time of the stepping thread); the lockstep
 real-time factor of ``single.toml`` through the real processes; the cost of refusing garbage (µs per
 message, per receiving process) and the lockstep real-time factor under a garbage flood at several
@@ -34,8 +35,8 @@ from formflight.wire.messages import Clock, Plan
 from formflight.wire.scenario import load_scenario, scenario_path
 
 __all__ = ["main", "bench_scale", "scale_table", "scale_plot",
-           "bench_se3", "bench_control_tick", "bench_lockstep", "bench_netem", "bench_reject", "bench_flood",
-           "bench_secure"]
+           "bench_se3", "bench_control_tick", "bench_agent_tick", "bench_lockstep", "bench_netem", "bench_reject",
+           "bench_flood", "bench_secure"]
 
 
 def bench_se3(n: int = 2000) -> dict[str, float]:
@@ -56,8 +57,9 @@ def bench_se3(n: int = 2000) -> dict[str, float]:
 
 
 def bench_control_tick(n: int = 2000) -> dict[str, float]:
-    """One control tick as the agent runs it with latency compensation: a new sample 45 ms old into
-    the observer, the prediction 10 ms ahead, the position loop on it, the command into the history."""
+    """One control tick with latency compensation through the public (array) API: a new sample 45 ms old
+    into the observer, the prediction 10 ms ahead, the position loop on it, the command into the history.
+    (The agent itself runs the same numbers in floats: :func:`bench_agent_tick`.)"""
     from formflight.agent.predictor import InnerLoopModel, StatePredictor
     from formflight.agent.se3 import FlatReference, SE3PositionController
     from formflight.wire.geometry import quat_to_rot
@@ -82,6 +84,74 @@ def bench_control_tick(n: int = 2000) -> dict[str, float]:
         ts.append(time.perf_counter() - t0)
     us = np.asarray(ts[100:]) * 1e6
     return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99))}
+
+
+def bench_agent_tick(robots: int = 4, duration_s: float = 8.0) -> dict[str, float]:
+    """Every ``AgentCore.tick`` of a grid of ``robots`` (k = 3, the paper's course in ``duration_s``, lab
+    plant) flown in process in the world's lockstep order (world core, vehicle links, no Zenoh): the
+    main thread's control path without the shell's decoding and publishing. Thread CPU time per tick (µs)
+    of the followers (all ticks, the 20 Hz QP included; and the median tick) and of the leader."""
+    from formflight.agent.core import AgentCore, StateEstimate
+    from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
+    from formflight.wire.messages import Command, State
+    from formflight.world.factory import build_core
+    from formflight.world.vehicle_links import VehicleLinks
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "grid.toml"
+        f.write_text(scenario_toml(ScenarioSpec("grid", robots, neighbours=3, duration_s=duration_s)))
+        s = load_scenario(f)
+    world, ids = build_core(s), [r.id for r in s.vehicle_robots]
+    links = VehicleLinks.from_scenario(s, ids)
+    agents = {r.id: AgentCore(s, r.id) for r in s.robot}
+    tick_ns = int(round(1e9 / s.control.rate_hz))
+    cost: dict[int, list[int]] = {i: [] for i in agents}
+    sent: list[tuple[int, int, Any]] = []
+
+    def apply(m: Command) -> None:
+        k = ids.index(m.id)
+        if m.mode == "attitude":
+            world.set_attitude_command(k, m.thrust, m.q_d, m.w_d, world.t_ns)
+        else:
+            world.set_rotor_command(k, m.f if m.mode == "rotor" else np.zeros(4), world.t_ns)
+
+    for tick in range(s.duration_ns // tick_ns + 1):
+        t_ns = tick * tick_ns
+        p, v, q, w = world.mocap_sample()
+        states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(ids)]
+        if links.state is not None:
+            states = links.deliver_states(t_ns, states)
+        for t_sent, src, plan in [x for x in sent if x[0] < t_ns]:
+            for j, a in agents.items():
+                if j != src:
+                    a.on_plan(src, plan, t_sent)
+        sent = [x for x in sent if x[0] >= t_ns]
+        by_id = {st.id: st for st in states}
+        for i, a in agents.items():
+            st = by_id.get(i)
+            est = None if st is None else StateEstimate(st.t_ns, st.p, st.v, st.q, st.w, measured_ns=st.measured_ns)
+            c0 = time.thread_time_ns()
+            out = a.tick(t_ns, est)
+            cost[i].append(time.thread_time_ns() - c0)
+            if out.plan is not None:
+                sent.append((t_ns, i, out.plan))
+            if a.has_vehicle:
+                m = Command(id=i, seq=tick + 1, t_ns=t_ns, mode=out.mode, thrust=out.thrust_n, q_d=out.q_d,
+                            w_d=out.w_d, f=out.f)
+                if links.cmd is not None:
+                    links.cmd.submit(t_ns, i, m.to_bytes(), key_suffix="cmd")
+                else:
+                    apply(m)
+        for _ in range(tick_ns // 1_000_000):
+            if links.cmd is not None:
+                for dl in links.cmd.pop_due(world.t_ns):
+                    apply(Command.from_bytes(dl.payload))
+            world.step(1)
+    fol = np.concatenate([np.asarray(c, float) for i, c in cost.items() if not agents[i].is_leader]) * 1e-3
+    lead = np.asarray(cost[s.leader_id], float) * 1e-3
+    return {"follower_mean_us": float(fol.mean()), "follower_p50_us": float(np.median(fol)),
+            "follower_p90_us": float(np.percentile(fol, 90)), "leader_mean_us": float(lead.mean()),
+            "leader_p50_us": float(np.median(lead)), "ticks": float(len(lead))}
 
 
 def bench_lockstep(scenario: Path, overrides: Sequence[str] = (), secure: bool = False) -> dict[str, float]:
@@ -619,6 +689,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = bench_control_tick()
         show("control_tick", r, f"{'predictor + SE(3) tick (µs)':<28} p50 {r['p50_us']:.0f}  p99 {r['p99_us']:.0f}  "
              "(a sample 45 ms old, predicted to +10 ms)")
+        r = bench_agent_tick()
+        show("agent_tick", r, f"{'AgentCore.tick, grid 4 (µs)':<28} follower mean {r['follower_mean_us']:.0f}  "
+             f"p50 {r['follower_p50_us']:.0f}  p90 {r['follower_p90_us']:.0f};  leader mean "
+             f"{r['leader_mean_us']:.0f}  p50 {r['leader_p50_us']:.0f}  (thread CPU, in process, QP included)")
     if "world" in want:
         from formflight.world.core import bench_world
 

@@ -243,7 +243,7 @@ class ShapeSchedule:
         else:
             b = smoothstep(u)[0]
             r = (1.0 - b) * ph.old_c[k] + b * ph.new_c[k]
-        return {j: float(r[n]) for n, j in enumerate(self.ids) if j != i and r[n] > 0.0}
+        return {j: c for j, c in zip(self.ids, r.tolist(), strict=True) if j != i and c > 0.0}
 
     def moving(self, t0_ns: int, t1_ns: int) -> bool:
         """Whether a change is in force anywhere in [t0_ns, t1_ns] (s_ij(t) not constant there)."""

@@ -8,6 +8,7 @@ extrapolated.
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from math import factorial
@@ -130,7 +131,7 @@ class PiecewisePolynomial:
             raise ValueError(f"derivative must be in 0..{MAX_DERIVATIVE}, got {derivative}")
         scalar = np.ndim(t_ns) == 0
         if scalar:  # one time (the guard, the FSM, the park point): the scalar path, no vector machinery
-            return self.derivatives(t_ns, derivative)[derivative]
+            return np.array(self._scalar_row(t_ns, derivative))
         t_rel = (np.atleast_1d(np.asarray(t_ns, dtype=np.int64)) - self.t0_ns).astype(float) * 1e-9
         k, tau, inside = self._locate(t_rel)
         c = self._dcoeffs[derivative][k]  # (len, A, n+1-r)
@@ -143,39 +144,71 @@ class PiecewisePolynomial:
         """Stack of derivatives 0..up_to at ``t_ns``: shape (up_to+1, A) or (up_to+1, len(t), A)."""
         if np.ndim(t_ns) != 0:
             return np.stack([self.evaluate(t_ns, r) for r in range(up_to + 1)])
+        return np.array(self.derivatives_list(t_ns, up_to))
+
+    def derivatives_list(self, t_ns: int, up_to: int = MAX_DERIVATIVE) -> list[list[float]]:
+        """:meth:`derivatives` at one time as nested lists of floats, rows = derivative orders 0..up_to,
+        columns = axes (the 100 Hz control loop: no arrays; the same numbers to the bit)."""
         if not 0 <= up_to <= MAX_DERIVATIVE:
             raise ValueError(f"up_to must be in 0..{MAX_DERIVATIVE}, got {up_to}")
-        # Scalar fast path (the 100 Hz control loop): locate the segment once.
-        t_rel = (int(t_ns) - self.t0_ns) * 1e-9
-        end = float(self._knots_s[-1])
-        if t_rel <= 0.0:
-            k, tau = 0, 0.0
-        elif t_rel >= end:
-            k, tau = self.n_segments - 1, float(self.durations_s[-1])
-        else:
-            k = int(np.searchsorted(self._knots_s, t_rel, side="right")) - 1
-            k = min(max(k, 0), self.n_segments - 1)
-            tau = t_rel - float(self._knots_s[k])
-        inside = 0.0 <= t_rel <= end
-        # Horner's rule on every derivative at once: one (derivatives × axes) array per power.
-        c = self._dstack[k]
-        acc = c[: up_to + 1, :, -1].copy()
-        for j in range(c.shape[2] - 2, -1, -1):
-            acc *= tau
-            acc += c[: up_to + 1, :, j]
+        k, tau, inside = self._locate_scalar(t_ns)
+        rows = self._rows[k]
+        # Horner's rule per derivative and axis, on the derivative's own powers (its highest first):
+        # a leading run of zeros would leave the sum at exactly 0.0, so the result is that of the padded table.
+        out = []
+        for r in range(up_to + 1):
+            row = []
+            for cs in rows[r]:
+                acc = 0.0
+                for c in cs:
+                    acc = acc * tau + c
+                row.append(acc)
+            out.append(row)
         if not inside:
-            acc[1:] = 0.0  # held end value, zero derivatives: never extrapolated
-        return acc
+            for r in range(1, up_to + 1):
+                out[r] = [0.0] * len(out[r])  # held end value, zero derivatives: never extrapolated
+        return out
+
+    def _scalar_row(self, t_ns, derivative: int) -> list[float]:
+        """One derivative at one time, as floats (the rows of :meth:`derivatives_list`)."""
+        k, tau, inside = self._locate_scalar(t_ns)
+        cols = self._rows[k][derivative]
+        if derivative > 0 and not inside:
+            return [0.0] * len(cols)
+        out = []
+        for cs in cols:
+            acc = 0.0
+            for c in cs:
+                acc = acc * tau + c
+            out.append(acc)
+        return out
+
+    def _locate_scalar(self, t_ns) -> tuple[int, float, bool]:
+        """Segment, local time and inside-span flag of one fleet time (as :meth:`_locate`, in floats)."""
+        t_rel = (int(t_ns) - self.t0_ns) * 1e-9
+        knots, end = self._knots_list
+        if t_rel <= 0.0:
+            return 0, 0.0, t_rel == 0.0
+        if t_rel >= end:
+            return len(knots) - 2, self._last_duration, t_rel == end
+        k = min(max(bisect_right(knots, t_rel) - 1, 0), len(knots) - 2)
+        return k, t_rel - knots[k], True
 
     @cached_property
-    def _dstack(self) -> np.ndarray:
-        """(m, MAX_DERIVATIVE+1, A, n+1): derivative r's coefficients, zero-padded to n+1 powers."""
-        m, a, n1 = self.coeffs.shape
-        out = np.zeros((m, MAX_DERIVATIVE + 1, a, n1))
-        for r, dc in enumerate(self._dcoeffs):
-            if r < n1:
-                out[:, r, :, : dc.shape[-1]] = dc
-        return out
+    def _knots_list(self) -> tuple[list[float], float]:
+        knots = self._knots_s.tolist()
+        return knots, knots[-1]
+
+    @cached_property
+    def _last_duration(self) -> float:
+        return float(self.durations_s[-1])
+
+    @cached_property
+    def _rows(self) -> list[list[list[list[float]]]]:
+        """[segment][derivative][axis] → that derivative's coefficients, highest power first (floats)."""
+        tables = [dc.tolist() for dc in self._dcoeffs]  # (m, A, n+1-r) each; order ≥ n+1: one zero
+        return [[[cs[::-1] for cs in tables[r][k]] for r in range(MAX_DERIVATIVE + 1)]
+                for k in range(self.n_segments)]
 
     def covers(self, t_ns: int) -> bool:
         return self.t0_ns <= t_ns <= self.t_end_ns
