@@ -30,9 +30,11 @@ def _numbers_only(x: object, path: str = "") -> None:
 
 def test_bench_json_is_numbers():
     res = _json("bench", "--only", "se3", "--only", "minsnap", "--json")
-    assert set(res) == {"se3", "control_tick", "minsnap"}  # --only se3 also times the predictor + SE(3) tick
+    # --only se3 also times the predictor + SE(3) tick and every AgentCore.tick of a 4-grid in process
+    assert set(res) == {"se3", "control_tick", "agent_tick", "minsnap"}
     _numbers_only(res)
     assert 0 < res["se3"]["p50_us"] < 1000 and 0 < res["minsnap"]["eq_median_us"] < 100_000
+    assert 0 < res["agent_tick"]["follower_p50_us"] < 100_000 and res["agent_tick"]["ticks"] > 1000
 
 
 def test_experiment_list_json():
