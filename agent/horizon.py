@@ -291,6 +291,7 @@ class RecedingHorizonPlanner:
         self.last_solve_s = 0.0
         self.last_solve_cpu_s = 0.0  # CPU time of this thread in the last update (preemption excluded)
         self.last_separation = "off"  # "off" | "free" (no row active) | "constrained" | "infeasible"
+        self.last_way_out = False  # the last constrained solve needed the way out (HorizonConfig, _way_out)
         self.separation: SeparatingPlanes | None = None
         self._raw: tuple | None = None  # the last samples of the neighbours' plans (see _desired_samples)
         if cfg.separation is not None:
@@ -542,7 +543,7 @@ class RecedingHorizonPlanner:
             coeffs = self._p_mat @ xd + self._g_mat @ d  # (m·(n+1), 4), seconds, segment-major
             self.last_separation = "off"
             if self.separation is not None and obstacles:
-                coeffs = self._separate(int(t_c_ns), coeffs, obstacles, previous, own_id, d[0, :3])
+                coeffs = self._separate(int(t_c_ns), coeffs, obstacles, previous, own_id, d[0, :3], d[1, :3])
             return self._plan(t_c_ns, coeffs)
         finally:
             self.last_solve_s = time.perf_counter() - t0
@@ -596,11 +597,12 @@ class RecedingHorizonPlanner:
         return pw @ c.T, dpw @ c.T
 
     def _separate(self, t_c_ns: int, coeffs: np.ndarray, obstacles: Sequence[Obstacle],
-                  previous: PiecewisePolynomial | None, own_id: int, p0: np.ndarray) -> np.ndarray:
+                  previous: PiecewisePolynomial | None, own_id: int, p0: np.ndarray, v0: np.ndarray) -> np.ndarray:
         """The plan's coefficients with the separation rows of agent/separation.py met (eq. 7 + (S)).
-        ``p0``: this robot's position at t_c (the plan's initial value)."""
+        ``p0``, ``v0``: this robot's position and velocity at t_c (the plan's initial state)."""
         sep = self.separation
         assert sep is not None
+        self.last_way_out = False
         obs_p = self._obstacle_samples(t_c_ns, obstacles, velocity=False)  # (J, K, 3)
         radii = [o.radius_m for o in obstacles]
         p_unc = sep.rows[0] @ coeffs[:, :3]
@@ -618,8 +620,6 @@ class RecedingHorizonPlanner:
         else:
             keep = sep.cfg.keep_m + np.array(radii)
             free = bool(np.all(d2 >= (keep * keep)[:, None]))
-        if not free:
-            keep = self._way_out(t_c_ns, obstacles, keep, p0)
         if free:
             self.last_separation = "free"
             return coeffs
@@ -629,9 +629,17 @@ class RecedingHorizonPlanner:
             lin_p, lin_v = self._linearisation(previous, t_c_ns)
         if columns:
             obs_p = column_points(obs_p, obstacles, (p_unc if lin_p is None else lin_p)[:, 2])
+        ids, unbiased = np.array([o.id for o in obstacles]), np.array([o.floor_m is not None for o in obstacles])
         try:
-            delta = sep.solve(coeffs, keep, obs_p, obs_v, np.array([o.id for o in obstacles]), own_id, lin_p, lin_v,
-                              p_unc=p_unc)
+            try:
+                delta = sep.solve(coeffs, keep, obs_p, obs_v, ids, own_id, lin_p, lin_v, p_unc=p_unc, unbiased=unbiased)
+            except SeparationInfeasible:  # no plan keeps it from here: one that brakes and backs away, if any
+                way_out = self._way_out(t_c_ns, obstacles, keep, p0, v0)
+                if way_out is keep:
+                    raise
+                delta = sep.solve(coeffs, way_out, obs_p, obs_v, ids, own_id, lin_p, lin_v, p_unc=p_unc,
+                                  unbiased=unbiased)
+                self.last_way_out = True
         except SeparationInfeasible:
             self.last_separation = "infeasible"
             raise
@@ -642,23 +650,35 @@ class RecedingHorizonPlanner:
         out[:, :3] += delta
         return out
 
-    def _way_out(self, t_c_ns: int, obstacles: Sequence[Obstacle], keep: np.ndarray, p0: np.ndarray) -> np.ndarray:
-        """(J,) ``keep``, or (J, K) where this robot is already closer than its keep to an obstacle at t_c
-        (it appeared, or its radius grew, inside): there the rows ask the distance to grow back at
-        ``exit_speed_mps`` from what it is now, min(keep, d₀ + v τ_k), so the QP has a way out instead of
-        no answer (a brake that stays inside)."""
+    def _way_out(self, t_c_ns: int, obstacles: Sequence[Obstacle], keep: np.ndarray, p0: np.ndarray,
+                 v0: np.ndarray) -> np.ndarray:
+        """After no plan kept ``keep`` (J,): the (J, K) rows, where the robot cannot keep it from here (an
+        obstacle appeared, or grew, next to it or in its way), that ask no more than a brake of the closing speed at
+        ``brake_mps2`` and then a retreat at ``exit_speed_mps`` can give, min(keep, d(τ_k)) with
+        d(τ) = d₀ − v τ + ½ a τ² up to the stop, then d_stop + v_exit (τ − τ_stop) — so the QP has an answer
+        that brakes and backs away instead of none (and a fallback brake along the plan, into it)."""
         sep = self.separation
         assert sep is not None
-        now = _batch_samples([o.plan for o in obstacles], t_c_ns, np.zeros(1), 0)[:, 0, 0, :3]  # (J, 3)
+        cfg = sep.cfg
+        now = _batch_samples([o.plan for o in obstacles], t_c_ns, np.zeros(1), 1)[:, 0, :2, :3]  # (J, 2, 3)
+        pos, vel = now[:, 0], now[:, 1]
         for n, o in enumerate(obstacles):
             if o.floor_m is not None:
-                now[n, 2] = min(max(p0[2], o.floor_m), now[n, 2] + o.radius_m)
-        d0 = np.linalg.norm(now - p0, axis=1)
-        inside = d0 < keep
-        if not inside.any():
+                pos[n, 2] = min(max(p0[2], o.floor_m), pos[n, 2] + o.radius_m)
+        rel = p0 - pos
+        d0 = np.linalg.norm(rel, axis=1)
+        u = rel / np.maximum(d0, 1e-9)[:, None]
+        closing = np.maximum(0.0, -(u * (v0 - vel)).sum(axis=1))  # (J,)
+        t_stop = closing / cfg.brake_mps2
+        d_stop = d0 - 0.5 * closing * t_stop
+        tau = sep.tau_s[None, :]
+        braking = d0[:, None] - closing[:, None] * tau + 0.5 * cfg.brake_mps2 * tau * tau
+        reach = np.where(tau < t_stop[:, None], braking, d_stop[:, None] + cfg.exit_speed_mps * (tau - t_stop[:, None]))
+        short = (reach < keep[:, None]).any(axis=1)
+        if not short.any():
             return keep
         out = np.repeat(keep[:, None], sep.tau_s.size, axis=1)
-        out[inside] = np.minimum(keep[inside, None], d0[inside, None] + sep.cfg.exit_speed_mps * sep.tau_s[None, :])
+        out[short] = np.minimum(keep[short, None], reach[short])
         return out
 
     def brake(self, t_c_ns: int, initial: np.ndarray, previous: PiecewisePolynomial,

@@ -92,8 +92,9 @@ class SeparationConfig:
             clearance a robot has now is kept, while a live robot's lossy link brakes no one (docs/formation.md).
         seen_radius_m: the radius about a silent robot as the mocap saw it (m; its state's error and the
             failsafe's first moments), growing at ``silent_growth_mps`` with the sighting's age.
-        exit_speed_mps: a robot already inside an obstacle's keep (it appeared or grew inside) is asked to
-            get out at this speed rather than given no plan (m/s).
+        exit_speed_mps, brake_mps2: a robot that cannot keep an obstacle's distance from where it is (one
+            appeared or grew next to it or in its way) is asked only to brake its closing speed at this
+            deceleration (m/s²), then back away at this speed (m/s), rather than given no plan.
         coast_tau_s: the failsafe's level coast: horizontal speed decays as exp(−t/τ) (s; drag).
         descent_mps, descent_gain_per_s: the failsafe's descent speed as flown (m/s; below the firmware's
             0.5: its proportional loop settles short) and its v_z loop gain (1/s).
@@ -115,6 +116,7 @@ class SeparationConfig:
     column_lookahead_s: float = 0.25
     seen_radius_m: float = 0.05
     exit_speed_mps: float = 0.5
+    brake_mps2: float = 5.0
     coast_tau_s: float = 1.5
     descent_mps: float = FAILSAFE_DESCENT_MPS - _FAILSAFE_THRUST_ERROR * GRAVITY_MPS2 / FAILSAFE_DESCENT_GAIN_PER_S
     descent_gain_per_s: float = FAILSAFE_DESCENT_GAIN_PER_S
@@ -286,9 +288,10 @@ class SeparatingPlanes:
         assert nv == self.null.shape[0]
 
     def _normals(self, lin_p: np.ndarray, lin_v: np.ndarray, obs_p: np.ndarray, obs_v: np.ndarray,
-                 own_id: int, ids: np.ndarray) -> np.ndarray:
+                 own_id: int, ids: np.ndarray, unbiased: np.ndarray | None = None) -> np.ndarray:
         """(J, K, 3) unit normals n_k of (S): from each neighbour toward the linearisation point, rotated
-        about +z by the closing-speed bias."""
+        about +z by the closing-speed bias — except for the ``unbiased`` (J,) ones: a dead robot's column
+        slides past no one (the bias is for two live robots agreeing on one plane)."""
         rel = lin_p[None, :, :] - obs_p  # (J, K, 3)
         # A pair more apart horizontally than vertically is separated by a vertical plane: passing above or
         # below another robot puts the lower one in the upper one's downwash (docs/formation.md).
@@ -304,6 +307,8 @@ class SeparatingPlanes:
         n = rel / norm[..., None]
         closing = -(n * (lin_v[None, :, :] - obs_v)).sum(axis=2)
         theta = (self.cfg.bias_rad / self.cfg.bias_speed_mps) * np.clip(closing, 0.0, self.cfg.bias_speed_mps)
+        if unbiased is not None and unbiased.any():
+            theta[unbiased] = 0.0
         c, s = np.cos(theta), np.sin(theta)
         nx = n[..., 0].copy()
         n[..., 0] = c * nx - s * n[..., 1]
@@ -312,7 +317,7 @@ class SeparatingPlanes:
 
     def solve(self, coeffs: np.ndarray, keep: np.ndarray, obs_p: np.ndarray, obs_v: np.ndarray,
               ids: np.ndarray, own_id: int, lin_p: np.ndarray | None, lin_v: np.ndarray | None,
-              p_unc: np.ndarray | None = None) -> np.ndarray | None:
+              p_unc: np.ndarray | None = None, unbiased: np.ndarray | None = None) -> np.ndarray | None:
         """The change of the plan's x, y, z coefficients (nv, 3) that solves (P), or None when the
         unconstrained optimum ``coeffs`` (nv, ≥3) already keeps ``keep`` (J,) or (J, K) from every neighbour at every
         sample. ``obs_p``, ``obs_v`` (J, K, 3): the neighbours' plans at the samples; ``lin_p``, ``lin_v``
@@ -333,7 +338,7 @@ class SeparatingPlanes:
                 return None
         if lin_p is None or lin_v is None:
             lin_p, lin_v = p_unc, self.rows[1] @ coeffs[:, :3]
-        n = self._normals(lin_p, lin_v, obs_p, obs_v, own_id, ids)  # (J, K, 3)
+        n = self._normals(lin_p, lin_v, obs_p, obs_v, own_id, ids, unbiased)  # (J, K, 3)
         # Row (j, k): n·(p_unc + W z − p_j) ≥ keep_j  →  [n_x W_k, n_y W_k, n_z W_k] z ≥ keep_j − n·(p_unc − p_j)
         g = (n[..., :, None] * self.w_pos[None, :, None, :]).reshape(-1, 3 * self.r)  # (J·K, 3r)
         h = (keep2 - (n * (p_unc[None] - obs_p)).sum(axis=2)).reshape(-1)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from formflight.agent.core import AgentCore, StateEstimate, command_path_delay_s
+from formflight.agent.core import AgentCore, command_path_delay_s
 from formflight.agent.margins import LoopDelays, axis_margins
 from formflight.agent.predictor import (
     ActuationHistory,
@@ -23,11 +23,9 @@ from formflight.agent.predictor import (
     observer_gains,
 )
 from formflight.agent.se3 import FlatReference, PositionGains, lead_force, saturate_force
-from formflight.wire.messages import Command, State
+from formflight.tools.inprocess import fly_in_process
 from formflight.wire.scenario import load_scenario
 from formflight.wire.vehicle import GRAVITY_MPS2, FirmwareGains, VehicleParams
-from formflight.world.factory import build_core
-from formflight.world.vehicle_links import VehicleLinks
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -39,57 +37,11 @@ LATENCY = ("netem.vehicle.state={delay_ms=40, jitter_ms=5}", "netem.vehicle.cmd=
 
 def _fly(name: str, overrides=()):
     """Fly a scenario through AgentCore + WorldCore + VehicleLinks in the world process's lockstep
-    order; return {robot: tracking errors over the track window (m)} and the pairwise shape RMS (m)."""
+    order (tools.inprocess); return {robot: tracking errors over the track window (m)} and the pairwise
+    shape RMS (m)."""
     s = load_scenario(name, list(overrides))
-    core = build_core(s)
-    ids = [r.id for r in s.vehicle_robots]
-    links = VehicleLinks.from_scenario(s, ids)
-    agents = {r.id: AgentCore(s, r.id) for r in s.robot}
-    tick_ns = int(S / s.control.rate_hz)
-    steps = tick_ns // MS
-    truth = {i: [] for i in ids}
-    plans: dict[int, list] = {i: [] for i in agents}
-    sent: list = []
-    ts = []
-    for tick in range(int(s.duration_ns // tick_ns) + 1):
-        t_ns = tick * tick_ns
-        p, v, q, w = core.mocap_sample()
-        states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(ids)]
-        if links.state is not None:
-            states = links.deliver_states(t_ns, states)
-        tr = core.truth()
-        ts.append(t_ns)
-        for k, i in enumerate(ids):
-            truth[i].append(tr["p"][k].copy())
-        for t_sent, src, plan in [x for x in sent if x[0] < t_ns]:  # plans sent before this tick
-            for j, a in agents.items():
-                if j != src:
-                    a.on_plan(src, plan, t_sent)
-        sent = [x for x in sent if x[0] >= t_ns]
-        by_id = {st.id: st for st in states}
-        for i, a in agents.items():
-            st = by_id.get(i)
-            est = None if st is None else StateEstimate(st.t_ns, st.p, st.v, st.q, st.w, measured_ns=st.measured_ns)
-            out = a.tick(t_ns, est)
-            if out.plan is not None:
-                plans[i].append((t_ns, out.plan))
-                sent.append((t_ns, i, out.plan))
-            if a.has_vehicle:
-                msg = Command(id=i, seq=tick + 1, t_ns=t_ns, mode=out.mode, thrust=out.thrust_n, q_d=out.q_d,
-                              w_d=out.w_d, f=out.f)
-                if links.cmd is not None:
-                    links.cmd.submit(t_ns, i, msg.to_bytes(), key_suffix="cmd")
-                else:
-                    _apply(core, ids.index(i), msg)
-        if t_ns >= s.duration_ns:
-            break
-        for _ in range(steps):
-            if links.cmd is not None:
-                for d in links.cmd.pop_due(core.t_ns):
-                    m = Command.from_bytes(d.payload)
-                    _apply(core, ids.index(m.id), m)
-            core.step(1)
-    ts = np.array(ts, dtype=np.int64)
+    run = fly_in_process(s)
+    ids, ts, truth, plans = [r.id for r in s.vehicle_robots], run.ts, run.truth, run.plans
     t0, t1 = int(s.leader.start_s * S), int(s.track_end_s * S)
     win = (ts >= t0) & (ts <= t1)
     errors = {}
@@ -108,13 +60,6 @@ def _fly(name: str, overrides=()):
                          - (s.shape_vector(b) - s.shape_vector(a))[:3])
                     shape[(a, b)] = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
     return errors, shape
-
-
-def _apply(core, k: int, m: Command) -> None:
-    if m.mode == "attitude":
-        core.set_attitude_command(k, m.thrust, m.q_d, m.w_d, core.t_ns)
-    else:
-        core.set_rotor_command(k, m.f if m.mode == "rotor" else np.zeros(4), core.t_ns)
 
 
 # ----------------------------------------------------------------------------- observer and predictor

@@ -179,10 +179,10 @@ def test_a_crashed_robots_vehicle_is_kept_clear_of_down_to_the_ground(children, 
     levels the vehicle, which coasts 0.3-0.5 m toward robot 4's slot as it descends, and lands there. The
     followers keep clear of where that failsafe flies it (a column down to the ground, never forgotten) and
     land clear of the wreck; the leader turns off its course around it (the followers follow) and back: no
-    robot's centre comes within min_separation of it, through the landing. Measured: the leader 0.63 m,
-    robot 3 0.73 m, robot 4 0.74 m (the kill lands at the launcher's wall-clock reaction, so a few cm vary
-    between runs); without the prediction robot 4 hit it, without the leader's avoidance the leader passed
-    at 0.50 m. A replan that finds no separated plan (the leader, once, as the column appears) recovers."""
+    robot's centre comes within min_separation of it, through the landing. Measured over three runs: the
+    leader 0.70-0.71 m, robot 3 0.70 m, robot 4 0.72-0.73 m (the kill lands at the launcher's wall-clock
+    reaction, so a few cm vary); without the prediction robot 4 hit it, without the leader's avoidance the
+    leader passed at 0.50 m. Should a replan find no separated plan, it recovers."""
     t_kill = 9.8
     ov = ["leader.duration_s=8", f"failure=[{{robot = 2, t_s = {t_kill}, kind = \"crash\"}}]"]
     out, proc = _start(children, tmp_path, "crash", ov)

@@ -235,7 +235,7 @@ def test_a_robot_inside_a_keep_that_appeared_around_it_gets_a_way_out():
     stay = hold(0, [0.0, 0.0, 1.0, 0.0])  # asked to hold where it is, inside the keep
     plan = pl.update(0, _at_rest([0.0, 0.0, 1.0, 0.0]), {1: stay}, {1: 1.0}, {1: np.zeros(4)},
                      obstacles=[wreck], own_id=3)
-    assert pl.last_separation == "constrained"
+    assert pl.last_separation == "constrained" and pl.last_way_out
     tau = pl.separation.tau_s
     gap = np.linalg.norm(plan.evaluate(np.round(tau * S).astype(np.int64))[:, :2] - [0.4, 0.0], axis=1)
     assert np.all(gap >= np.minimum(cfg.keep_m, 0.4 + cfg.exit_speed_mps * tau) - 1e-6), gap

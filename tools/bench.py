@@ -2,7 +2,8 @@
 
 Figures: minimum-snap solve for the 8-keyframe course (equality-only and bounded) and for 1 000
 keyframes (banded); the formation QP (and with the separation rows: inactive, and solved by PIQP;
-docs/formation.md); one SE(3) control step and one predictor + SE(3) tick; world step per vehicle at
+docs/formation.md); one SE(3) control step, one predictor + SE(3) tick, and every AgentCore tick of a
+4-robot grid flown in process (``agent_tick``: the agent's control path, CPU per tick); world step per vehicle at
 N = 1, 4, 16, 64 with the "ideal" and the "lab" plant (CPU time of the stepping thread); the lockstep
 real-time factor of ``single.toml`` through the real processes; the cost of refusing garbage (µs per
 message, per receiving process) and the lockstep real-time factor under a garbage flood at several
@@ -34,8 +35,8 @@ from formflight.wire.messages import Clock, Plan
 from formflight.wire.scenario import load_scenario, scenario_path
 
 __all__ = ["main", "bench_scale", "scale_table", "scale_plot",
-           "bench_se3", "bench_control_tick", "bench_lockstep", "bench_netem", "bench_reject", "bench_flood",
-           "bench_secure"]
+           "bench_se3", "bench_control_tick", "bench_agent_tick", "bench_lockstep", "bench_netem", "bench_reject",
+           "bench_flood", "bench_secure"]
 
 
 def bench_se3(n: int = 2000) -> dict[str, float]:
@@ -56,8 +57,9 @@ def bench_se3(n: int = 2000) -> dict[str, float]:
 
 
 def bench_control_tick(n: int = 2000) -> dict[str, float]:
-    """One control tick as the agent runs it with latency compensation: a new sample 45 ms old into
-    the observer, the prediction 10 ms ahead, the position loop on it, the command into the history."""
+    """One control tick with latency compensation through the public (array) API: a new sample 45 ms old
+    into the observer, the prediction 10 ms ahead, the position loop on it, the command into the history.
+    (The agent itself runs the same numbers in floats: :func:`bench_agent_tick`.)"""
     from formflight.agent.predictor import InnerLoopModel, StatePredictor
     from formflight.agent.se3 import FlatReference, SE3PositionController
     from formflight.wire.geometry import quat_to_rot
@@ -82,6 +84,27 @@ def bench_control_tick(n: int = 2000) -> dict[str, float]:
         ts.append(time.perf_counter() - t0)
     us = np.asarray(ts[100:]) * 1e6
     return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99))}
+
+
+def bench_agent_tick(robots: int = 4, duration_s: float = 8.0) -> dict[str, float]:
+    """Every ``AgentCore.tick`` of a grid of ``robots`` (k = 3, the paper's course in ``duration_s``, lab
+    plant) flown in process in the world's lockstep order (world core, vehicle links, no Zenoh): the
+    main thread's control path without the shell's decoding and publishing. Thread CPU time per tick (µs)
+    of the followers (all ticks, the 20 Hz QP included; and the median tick) and of the leader."""
+    from formflight.tools.inprocess import fly_in_process
+    from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "grid.toml"
+        f.write_text(scenario_toml(ScenarioSpec("grid", robots, neighbours=3, duration_s=duration_s)))
+        s = load_scenario(f)
+    run = fly_in_process(s)
+    cost, agents = run.tick_cpu_ns, run.agents
+    fol = np.concatenate([np.asarray(c, float) for i, c in cost.items() if not agents[i].is_leader]) * 1e-3
+    lead = np.asarray(cost[s.leader_id], float) * 1e-3
+    return {"follower_mean_us": float(fol.mean()), "follower_p50_us": float(np.median(fol)),
+            "follower_p90_us": float(np.percentile(fol, 90)), "leader_mean_us": float(lead.mean()),
+            "leader_p50_us": float(np.median(lead)), "ticks": float(len(lead))}
 
 
 def bench_lockstep(scenario: Path, overrides: Sequence[str] = (), secure: bool = False) -> dict[str, float]:
@@ -619,6 +642,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = bench_control_tick()
         show("control_tick", r, f"{'predictor + SE(3) tick (µs)':<28} p50 {r['p50_us']:.0f}  p99 {r['p99_us']:.0f}  "
              "(a sample 45 ms old, predicted to +10 ms)")
+        r = bench_agent_tick()
+        show("agent_tick", r, f"{'AgentCore.tick, grid 4 (µs)':<28} follower mean {r['follower_mean_us']:.0f}  "
+             f"p50 {r['follower_p50_us']:.0f}  p90 {r['follower_p90_us']:.0f};  leader mean "
+             f"{r['leader_mean_us']:.0f}  p50 {r['leader_p50_us']:.0f}  (thread CPU, in process, QP included)")
     if "world" in want:
         from formflight.world.core import bench_world
 
