@@ -50,6 +50,9 @@ _CLEAR_OF_GROUND_M = 0.15  # above its ground height a taking-off robot counts a
 # A wreck slides in its own ground effect as it comes down (0.15 m measured, docs/formation.md): the touchdown
 # keeps this much more from where its failsafe would bring it down than the separation keeps in flight.
 _TOUCHDOWN_MARGIN_M = 0.15
+# A broadcast plan covers this far ahead (s): a follower's horizon (1.5 s) after the failure timeout (1 s) of
+# silence, beyond which it drops the sender anyway, with a margin.
+_BROADCAST_SPAN_S = 3.0
 # A leader goes back onto its course when its replan has converged this close (m, m/s): no step in its reference.
 _BACK_ON_COURSE = 0.002
 
@@ -381,11 +384,14 @@ class AgentCore:
         goto, track, hover, land): sent when it changes and re-sent at the broadcast rate, so a
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
-        # (On the ground before takeoff the FSM rebuilds its hold at every tick, so it goes out at 100 Hz:
-        # 120 kbps for the first half second. Not sending it then shifts netem's seeded loss stream, and
-        # tests/test_findings.py's Fig. 7 bound rests on one realisation of it: docs/performance.md.)
+        # (On the ground before takeoff the FSM rebuilds its hold at every tick, so it goes out at 100 Hz.
+        # Not sending it then shifts netem's seeded loss stream, and tests/test_findings.py's Fig. 7 bound
+        # rests on one realisation of it (docs/performance.md); a hold goes out as the constant it is.)
         if self.transmitting and in_force is not None and (due or in_force is not self._published):
-            out.plan = self._published = in_force
+            self._published = in_force
+            # On the radio: the segments a receiver can use before the next broadcast (a leader's course is
+            # ~1.3 kB whole; 57.6 kbps is the radio's), at the lowest exact degree.
+            out.plan = in_force.window(t_ns, _BROADCAST_SPAN_S).trimmed()
 
     def _measure(self, est: StateEstimate, p: list[float]) -> None:
         """Hand the predictor this tick's sample (``p``: est.p as floats), stamped with when it was taken."""

@@ -34,11 +34,10 @@ def test_virtual_leader_leads_three_followers(children, tmp_path):
     scen, run = _fly(children, tmp_path, "virtual", ["robot[0].role=\"virtual-leader\"", "leader.duration_s=10"])
     assert 1 not in run.truth_t, "a virtual leader has no vehicle"
     t0, t1 = int((scen.leader.start_s + 2) * _NS), int(scen.track_end_s * _NS)
-    leader_plan = run.plans[1][0][1]
     for i in (2, 3, 4):
         t = run.truth_t[i]
         m = (t >= t0) & (t <= t1)
-        want = leader_plan.evaluate(t[m])[:, :3] + scen.shape_vector(i)[:3]
+        want = run.planned_derivative(1, t[m], 0)[:, :3] + scen.shape_vector(i)[:3]  # its plan in force
         err = np.linalg.norm(run.truth_p[i][m] - want, axis=1)
         print(f"robot {i} vs virtual leader + s_1{i}: RMS {np.sqrt(np.mean(err**2)) * 100:.2f} cm", file=sys.stderr)
         assert np.sqrt(np.mean(err**2)) < 0.0105  # 0.57-0.69 cm measured (lab plant)

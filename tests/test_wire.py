@@ -223,6 +223,29 @@ def test_poly_vector_matches_scalar_and_horner():
     assert math.isclose(p.evaluate(p.t0_ns + 300_000_000)[0], sum(c[j] * tau**j for j in range(len(c))), rel_tol=1e-12)
 
 
+def test_poly_window_and_trim_are_the_same_plan_where_they_are_sent_for():
+    """A broadcast sends the segments overlapping [t, t + span] at the lowest exact degree: the same values
+    and derivatives over that span (to the integer-ns start), fewer bytes (a leader's course, a hold)."""
+    c = np.random.default_rng(3).normal(size=(7, 4, 8))
+    course = PiecewisePolynomial(5 * 10**9, np.full(7, 8.0 / 7), c)
+    t = 7 * 10**9
+    w = course.window(t, 3.0)
+    assert w.n_segments < course.n_segments and w.t0_ns <= t and w.t_end_ns >= t + 3 * 10**9
+    ts = np.linspace(t, t + 3 * 10**9, 31).astype(np.int64)
+    for r in range(4):  # to within its start time on the integer-ns clock (< 0.5 ns off the float knot)
+        scale = np.abs(course.evaluate(ts, r + 1)).max() * 1e-9
+        np.testing.assert_allclose(w.evaluate(ts, r), course.evaluate(ts, r), rtol=0, atol=scale)
+    assert course.window(course.t0_ns, 100.0) is course
+    assert course.window(course.t_end_ns + 10**9, 3.0).n_segments == 1  # past the end: the last segment
+    sent = Plan.from_polynomial(1, 1, t, "leader", w)
+    assert len(sent.to_bytes()) < 0.6 * len(Plan.from_polynomial(1, 1, t, "leader", course).to_bytes())
+    h = PiecewisePolynomial(0, np.array([1.0]), np.pad([[[1.0], [2.0], [1.0], [0.3]]], ((0, 0), (0, 0), (0, 7))))
+    ht = h.trimmed()
+    assert ht.degree == 0 and course.trimmed() is course
+    np.testing.assert_array_equal(ht.evaluate(np.array([0, 5 * 10**8])), h.evaluate(np.array([0, 5 * 10**8])))
+    assert len(Plan.from_polynomial(1, 1, 0, "leader", ht).to_bytes()) < 100
+
+
 def test_poly_refuses_bad_shapes():
     with pytest.raises(ValueError):
         PiecewisePolynomial(0, [1.0], np.zeros((2, 4, 3)))

@@ -212,3 +212,27 @@ class PiecewisePolynomial:
 
     def covers(self, t_ns: int) -> bool:
         return self.t0_ns <= t_ns <= self.t_end_ns
+
+    def window(self, t_ns: int, span_s: float) -> PiecewisePolynomial:
+        """The whole segments that overlap [t_ns, t_ns + span_s] (the plan itself when that is all of them):
+        what a receiver needs of a long plan over that span, the same polynomials, starting at the first
+        kept segment's start (on the integer-ns clock: < 0.5 ns off the float knot). Past its span the plan
+        is not extended (it holds its end value as any plan)."""
+        rel = (int(t_ns) - self.t0_ns) * 1e-9
+        knots = self._knots_s
+        first = max(0, min(int(np.searchsorted(knots, rel, side="right")) - 1, self.n_segments - 1))
+        last = max(first, min(int(np.searchsorted(knots, rel + float(span_s), side="left")), self.n_segments))
+        if first == 0 and last >= self.n_segments:
+            return self
+        last = max(last, first + 1)
+        return PiecewisePolynomial(self.t0_ns + int(round(knots[first] * 1e9)), self.durations_s[first:last],
+                                   self.coeffs[first:last])
+
+    def trimmed(self) -> PiecewisePolynomial:
+        """The same plan at the lowest degree that holds it exactly (trailing all-zero powers dropped: a
+        hold is a constant); the plan itself when nothing is zero."""
+        nz = np.flatnonzero(np.any(self.coeffs != 0.0, axis=(0, 1)))
+        n1 = int(nz[-1]) + 1 if nz.size else 1
+        if n1 == self.coeffs.shape[2]:
+            return self
+        return PiecewisePolynomial(self.t0_ns, self.durations_s, self.coeffs[:, :, :n1])
