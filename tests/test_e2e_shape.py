@@ -180,7 +180,7 @@ def test_a_crashed_robots_vehicle_is_kept_clear_of_down_to_the_ground(children, 
     followers keep clear of where that failsafe flies it (a column down to the ground, never forgotten) and
     land clear of the wreck; the leader turns off its course around it (the followers follow) and back: no
     robot's centre comes within min_separation of it, through the landing. Measured over three runs: the
-    leader 0.70-0.71 m, robot 3 0.70 m, robot 4 0.72-0.73 m (the kill lands at the launcher's wall-clock
+    leader 0.70-0.71 m, robot 3 0.69-0.70 m, robot 4 0.71-0.73 m (the kill lands at the launcher's wall-clock
     reaction, so a few cm vary); without the prediction robot 4 hit it, without the leader's avoidance the
     leader passed at 0.50 m. Should a replan find no separated plan, it recovers."""
     t_kill = 9.8
