@@ -38,7 +38,7 @@ from formflight.agent.se3 import (
 from formflight.agent.separation import SeparationConfig, SeparationInfeasible, obstacles_from
 from formflight.wire.config import ScenarioError
 from formflight.wire.formation_change import FormationChange, ShapeSchedule
-from formflight.wire.geometry import quat_to_rot, wrap_angle
+from formflight.wire.geometry import quat_to_rot, quat_to_rot_rows, wrap_angle, yaw_of
 from formflight.wire.poly import PiecewisePolynomial
 from formflight.wire.scenario import Scenario
 from formflight.wire.vehicle import ROTOR_MODE_GAINS, FirmwareGains, mixer_matrix
@@ -62,23 +62,11 @@ def _floats(x) -> list[float]:
     return x.tolist() if isinstance(x, np.ndarray) else [float(c) for c in x]
 
 
-def _yaw(q) -> float:
-    """``wire.geometry.yaw_of`` of one quaternion [w, x, y, z] (Z-Y-X yaw), in floats."""
-    w, x, y, z = _floats(q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def _thrust_axis_and_rate(q_d, w_d) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """b_d = R_d e3 and ḃ_d = R_d(Ω_d × e3) of a command (q_d [w, x, y, z], Ω_d body rad/s), with R_d
-    the normalised quaternion's rotation (``wire.geometry.quat_to_rot``), in floats."""
-    w, x, y, z = q_d
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    u0, u1 = w_d[1], -w_d[0]  # Ω_d × e3 = (Ω_y, −Ω_x, 0): the first two columns of R_d
-    return ((2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)),
-            ((1 - 2 * (y * y + z * z)) * u0 + 2 * (x * y - w * z) * u1,
-             2 * (x * y + w * z) * u0 + (1 - 2 * (x * x + z * z)) * u1,
-             2 * (x * z - w * y) * u0 + 2 * (y * z + w * x) * u1))
+    """b_d = R_d e3 and ḃ_d = R_d(Ω_d × e3) of a command (q_d [w, x, y, z], Ω_d body rad/s), in floats."""
+    r0, r1, r2 = quat_to_rot_rows(q_d)
+    u0, u1 = w_d[1], -w_d[0]  # Ω_d × e3 = (Ω_y, −Ω_x, 0): only R_d's first two columns act on it
+    return (r0[2], r1[2], r2[2]), (r0[0] * u0 + r0[1] * u1, r1[0] * u0 + r1[1] * u1, r2[0] * u0 + r2[1] * u1)
 
 
 def _percentile_us(ranked: list[float], q: float) -> float:
@@ -275,8 +263,7 @@ class AgentCore:
         their mocap states for them (:meth:`on_seen`), and only for them."""
         if self.separation is None or not self.listens_to:
             return []
-        after = int(round(self.separation.silent_after_s * _NS))
-        return [j for j, (_, heard) in self.neighbours.heard().items() if t_ns - heard > after]
+        return self.neighbours.quiet(t_ns, int(round(self.separation.silent_after_s * _NS)))
 
     def on_seen(self, robot: int, t_ns: int, p: np.ndarray, v: np.ndarray) -> None:
         """A silent robot's vehicle as the mocap saw it at ``t_ns`` (the lab's motion capture sees every
@@ -334,7 +321,7 @@ class AgentCore:
         if est is None:  # virtual leader: no vehicle; it only plans and broadcasts
             p, yaw = self.start_point[:3], float(self.start_point[3])
         else:
-            p, yaw = _floats(est.p), _yaw(est.q)
+            p, yaw = _floats(est.p), yaw_of(est.q)
         out.events.extend(self._pending_events)
         self._pending_events.clear()
         self._mark_changes(t_ns, out)
@@ -458,6 +445,12 @@ class AgentCore:
         away = away / n if n > 1e-6 else np.array([0.0, 1.0])
         return np.array([p[0] + 2.0 * away[0], p[1] + 2.0 * away[1], p[2]])
 
+    def _obstacles(self, t_ns: int) -> list:
+        """Every robot this one keeps clear of, as the separation sees it at ``t_ns`` (agent/separation.py)."""
+        assert self.separation is not None
+        return obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
+                              seen=self._seen)
+
     def _wreck_keepouts(self, t_ns: int) -> list[tuple[float, float, float]]:
         """Where a neighbour presumed dead comes down if its failsafe lands it (its predicted column's foot),
         with the radius the separation keeps from it plus the touchdown margin: no robot lands on a wreck.
@@ -465,8 +458,7 @@ class AgentCore:
         spot must not land on a neighbour's)."""
         assert self.separation is not None
         keep = self.separation.keep_m
-        obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
-                                   seen=self._seen)
+        obstacles = self._obstacles(t_ns)
         wrecks = [(float(x), float(y), keep + o.radius_m + _TOUCHDOWN_MARGIN_M) for o in obstacles
                   if o.floor_m is not None and o.lookahead_s is None
                   for x, y in [o.plan.evaluate(o.plan.t_end_ns)[:2]]]
@@ -520,8 +512,7 @@ class AgentCore:
         if (self.fsm.phase is not FlightPhase.TRACK or not self.track_start_ns <= t_ns < self.track_end_ns
                 or not self._is_due("replan", t_ns, self.replan_ns) or self.failed):
             return
-        columns = [o for o in obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
-                                             seen=self._seen) if o.floor_m is not None]
+        columns = [o for o in self._obstacles(t_ns) if o.floor_m is not None]
         if not columns and not self._avoiding:
             return
         src = self.last_plan if self.last_plan is not None and self.last_plan.covers(t_ns) else self._course
@@ -559,10 +550,7 @@ class AgentCore:
         assert self.horizon is not None
         h = self.horizon
         if obstacles is None:
-            obstacles = []
-            if self.separation is not None:
-                obstacles = obstacles_from(self.neighbours.heard(), t_ns, self.separation, predictions=self._coasts,
-                                           seen=self._seen)
+            obstacles = self._obstacles(t_ns) if self.separation is not None else []
         try:
             plan = h.update(t_ns, initial, plans, weights, shape_to, obstacles=obstacles, previous=self.last_plan,
                             own_id=self.id)

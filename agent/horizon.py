@@ -660,11 +660,9 @@ class RecedingHorizonPlanner:
         sep = self.separation
         assert sep is not None
         cfg = sep.cfg
-        now = _batch_samples([o.plan for o in obstacles], t_c_ns, np.zeros(1), 1)[:, 0, :2, :3]  # (J, 2, 3)
-        pos, vel = now[:, 0], now[:, 1]
-        for n, o in enumerate(obstacles):
-            if o.floor_m is not None:
-                pos[n, 2] = min(max(p0[2], o.floor_m), pos[n, 2] + o.radius_m)
+        now = _batch_samples([o.plan for o in obstacles], t_c_ns, np.zeros(1), 1)[:, :, :2, :3]  # (J, 1, 2, 3)
+        pos = column_points(now[:, :, 0], obstacles, np.array([p0[2]]))[:, 0]  # a column's point nearest p0
+        vel = now[:, 0, 1]
         rel = p0 - pos
         d0 = np.linalg.norm(rel, axis=1)
         u = rel / np.maximum(d0, 1e-9)[:, None]

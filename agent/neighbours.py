@@ -141,6 +141,10 @@ class NeighbourTable:
         self.others = self.others | (set(self.nominal_row) - set(row))
         self.nominal_row = row
 
+    def quiet(self, t_ns: int, after_ns: int) -> list[int]:
+        """The robots heard at least once whose last plan arrived more than ``after_ns`` before ``t_ns``."""
+        return [j for j, h in self._heard_ns.items() if t_ns - h > after_ns]
+
     def heard(self) -> dict[int, tuple[PiecewisePolynomial, int]]:
         """``{j: (last plan, fleet ns it was last heard)}`` of every robot heard at least once, weighted or not."""
         return {j: (p, self._heard_ns[j]) for j, p in self._plans.items()}

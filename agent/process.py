@@ -256,19 +256,14 @@ class _Agent:
     def _see(self, t_ns: int) -> None:
         """Hand the core the mocap state of each silent neighbour: the newest stamped before this tick in
         lockstep (the world published it before this robot's own state of t_ns, on the same link: the same
-        one in every run), the newest in realtime. Decoded and checked like any message."""
+        one in every run), the newest in realtime. Decoded and checked like any message, newest first, only
+        until one will do."""
         for j in self.core.silent_neighbours(t_ns):
-            ring = self._seen_raw.get(j)
-            if not ring:
-                continue
-            best = None
-            for rec in list(ring):
+            for rec in reversed(list(self._seen_raw.get(j, ()))):
                 msg = decode(rec, self.rejects, now_ns=t_ns, tolerance_ns=self.tolerance_ns)
-                if isinstance(msg, State) and (msg.t_ns < t_ns or not self.lockstep) and (
-                        best is None or msg.t_ns > best.t_ns):
-                    best = msg
-            if best is not None:
-                self.core.on_seen(j, best.t_ns, best.p, best.v)
+                if isinstance(msg, State) and (msg.t_ns < t_ns or not self.lockstep):
+                    self.core.on_seen(j, msg.t_ns, msg.p, msg.v)
+                    break
 
     def _run_tick(self, t_ns: int, est: StateEstimate | None) -> None:
         self.now_ns = t_ns

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from formflight.agent.core import _percentile_us, _thrust_axis_and_rate, _yaw
+from formflight.agent.core import _percentile_us, _thrust_axis_and_rate
 from formflight.agent.neighbours import NeighbourTable
 from formflight.agent.predictor import ActuationHistory, InnerLoopModel, PredictorConfig, StatePredictor
 from formflight.agent.se3 import FlatReference, PositionGains, SE3PositionController
@@ -166,7 +166,8 @@ def test_command_axis_and_rate_in_floats_match_the_rotation_matrix():
         b, bdot = _thrust_axis_and_rate(q.tolist(), w.tolist())
         assert list(b) == R[:, 2].tolist()  # the same float expressions as quat_to_rot's
         np.testing.assert_allclose(bdot, R @ np.array([w[1], -w[0], 0.0]), rtol=0, atol=4e-16 * (1 + np.abs(w).max()))
-        assert _yaw(q) == pytest.approx(yaw_of(q), abs=1e-15)
+        old = float(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))  # numpy's, before
+        assert yaw_of(q) == pytest.approx(old, abs=1e-15)
 
 
 def test_status_percentiles_are_numpys():

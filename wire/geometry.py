@@ -13,6 +13,7 @@ __all__ = [
     "hat",
     "vee",
     "quat_to_rot",
+    "quat_to_rot_rows",
     "rot_to_quat",
     "rot_to_quat_scalars",
     "quat_multiply",
@@ -56,21 +57,28 @@ def vee(M: np.ndarray) -> np.ndarray:
     )
 
 
+def _quat_floats(q) -> list[float]:
+    return q.tolist() if isinstance(q, np.ndarray) else [float(c) for c in q]
+
+
+def quat_to_rot_rows(q) -> tuple[tuple[float, float, float], ...]:
+    """:func:`quat_to_rot` of one quaternion [w, x, y, z] (normalised) as three rows of plain floats: the
+    100 Hz loop's form, where a numpy call costs more than its arithmetic."""
+    w, x, y, z = _quat_floats(q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (world-from-body) of a quaternion [w, x, y, z], normalising q.
 
     Shape (..., 4) → (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
     if q.ndim == 1:  # the 100 Hz path: plain floats are several times faster than stacking
-        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        w, x, y, z = (float(c) / n for c in q)
-        return np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
+        return np.array(quat_to_rot_rows(q))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
@@ -181,11 +189,14 @@ def quat_log(q: np.ndarray) -> np.ndarray:
 
 
 def yaw_of(q: np.ndarray) -> float | np.ndarray:
-    """Yaw ψ (rad, Z-Y-X) of quaternions [w, x, y, z]: float for one, array for (..., 4)."""
-    q = np.asarray(q, dtype=float)
+    """Yaw ψ (rad, Z-Y-X) of quaternions [w, x, y, z]: float for one (in plain floats), array for (..., 4)."""
+    if not isinstance(q, np.ndarray):
+        q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    psi = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return float(psi) if q.ndim == 1 else psi
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def yaw_rotation(psi: float | np.ndarray) -> np.ndarray:

@@ -881,12 +881,10 @@ def _listening(s: Scenario, sched: ShapeSchedule | None) -> dict[int, tuple[int,
         return {r.id: () for r in s.robot}
     sched = sched if sched is not None else s.shape_schedule()
 
-    def takes(i: int) -> set[int]:
-        near = sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
-        return sched.hears(i) | near
+    def near(i: int) -> set[int]:
+        return sched.near(i, max(f.separation_range_m, s.min_separation_m)) if f.separation else set()
 
-    def near_only(i: int) -> tuple[int, ...]:  # a flying leader: only whom it must not hit if it dies
-        return tuple(sorted(sched.near(i, max(f.separation_range_m, s.min_separation_m)))) if f.separation else ()
+    def takes(r) -> set[int]:  # a flying leader: only whom it must not hit should they die
+        return (sched.hears(r.id) | near(r.id)) if r.role == "follower" else near(r.id) if r.has_vehicle else set()
 
-    return {r.id: (tuple(sorted(takes(r.id))) if r.role == "follower" else near_only(r.id) if r.has_vehicle else ())
-            for r in s.robot}
+    return {r.id: tuple(sorted(takes(r))) for r in s.robot}
