@@ -128,6 +128,7 @@ class TickOutput:
     w_d: np.ndarray = field(default_factory=lambda: np.zeros(3))
     f: np.ndarray = field(default_factory=lambda: np.zeros(4))
     plan: PiecewisePolynomial | None = None  # to broadcast on plan/<i> this tick
+    slot: bool = False  # this tick is a radio slot: the plan (if any) went out, then done/<i> (lockstep)
     events: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     status: dict[str, Any] | None = None
 
@@ -147,7 +148,11 @@ class AgentCore:
         self.status_ns = 100_000_000  # status at 10 Hz
         # Periodic work is due at the first tick at or after its time (a realtime agent that fell
         # behind skips ticks, and must not skip the work with them).
-        self._due: dict[str, int] = {"status": 0, "rebroadcast": 0, "replan": 0}
+        self._due: dict[str, int] = {"status": 0, "rebroadcast": 0, "slot": 0}
+        # Plans go on the radio only in the slots of this grid (a follower's replans are its ticks), so a
+        # neighbour in lockstep waits for this robot only once a slot (docs/wire.md, done/<i>).
+        self.slot_ns = s.plan_slot_ns
+        self._slot = False
         c = s.control
         beta = c.rate_feedback if c.predict else 0.0  # needs the predicted acceleration
         gains = PositionGains.from_bandwidth(self.params.mass_kg, omega_n=c.omega_n_rad_s, zeta=c.zeta,
@@ -221,8 +226,7 @@ class AgentCore:
                                **({"kappa": tuple(f.kappa)} if f.kappa else {}))
             if not self.is_leader:
                 self.horizon = RecedingHorizonPlanner(hc)
-                self.replan_ns = int(round(_NS / f.replan_hz))
-                self.rebroadcast_ns = self.replan_ns  # a follower's plan goes out at every replan
+                self.rebroadcast_ns = self.slot_ns  # a follower's plan goes out at every replan (every slot)
                 assert self.schedule is not None
                 self.nominal_row = self.schedule.row(robot_id, 0)
                 # the robots it hears, and those it keeps clear of (Scenario.listening: flat in N)
@@ -235,7 +239,6 @@ class AgentCore:
                 # A flying leader keeps clear of a dead robot only (its course is the formation's reference;
                 # the followers keep clear of it): the same QP with its course as x_d, near robots' columns.
                 self.horizon = RecedingHorizonPlanner(hc)
-                self.replan_ns = int(round(_NS / f.replan_hz))
                 self.listens_to = list(s.listening()[robot_id])
                 self.neighbours = NeighbourTable(robot_id, {}, f.failure_timeout_s, others=self.listens_to)
                 self.fsm.touchdown_keepouts = self._wreck_keepouts
@@ -258,12 +261,13 @@ class AgentCore:
         if sender in self.listens_to:
             self.neighbours.on_plan(sender, plan, t_ns)
 
-    def silent_neighbours(self, t_ns: int) -> list[int]:
+    def silent_neighbours(self, t_ns: int, ahead_s: float = 0.0) -> list[int]:
         """The robots this one keeps clear of that have sent no plan for ``silent_after_s``: the shell reads
-        their mocap states for them (:meth:`on_seen`), and only for them."""
+        their mocap states for them (:meth:`on_seen`), and only for them. With ``ahead_s``: those that will
+        count as silent within ``ahead_s`` if they stay quiet (the shell starts taking their states then)."""
         if self.separation is None or not self.listens_to:
             return []
-        return self.neighbours.quiet(t_ns, int(round(self.separation.silent_after_s * _NS)))
+        return self.neighbours.quiet(t_ns, int(round(max(0.0, self.separation.silent_after_s - ahead_s) * _NS)))
 
     def on_seen(self, robot: int, t_ns: int, p: np.ndarray, v: np.ndarray) -> None:
         """A silent robot's vehicle as the mocap saw it at ``t_ns`` (the lab's motion capture sees every
@@ -318,6 +322,7 @@ class AgentCore:
     # -------------------------------------------------------------------------------- one tick
     def tick(self, t_ns: int, est: StateEstimate | None) -> TickOutput:
         out = TickOutput(mode="off")
+        self._slot = out.slot = self._is_due("slot", t_ns, self.slot_ns)
         if est is None:  # virtual leader: no vehicle; it only plans and broadcasts
             p, yaw = self.start_point[:3], float(self.start_point[3])
         else:
@@ -370,10 +375,11 @@ class AgentCore:
         """``plan/<i>`` is always the plan in force — what the robot flies now, in every phase (takeoff,
         goto, track, hover, land): sent when it changes and re-sent at the broadcast rate, so a
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
+        if not out.slot:  # a change made between slots goes out at the next one (at most a slot later)
+            return
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
-        # (On the ground before takeoff the FSM rebuilds its hold at every tick, so it goes out at 100 Hz.
-        # Not sending it then shifts netem's seeded loss stream, and tests/test_findings.py's Fig. 7 bound
-        # rests on one realisation of it (docs/performance.md); a hold goes out as the constant it is.)
+        # (On the ground before takeoff the FSM rebuilds its hold from the mocap at every tick: it goes out
+        # once a slot, as the constant it is.)
         if self.transmitting and in_force is not None and (due or in_force is not self._published):
             self._published = in_force
             # On the radio: the segments a receiver can use before the next broadcast (a leader's course is
@@ -489,7 +495,7 @@ class AgentCore:
         tracking = self.fsm.phase in (FlightPhase.GOTO_START, FlightPhase.TRACK) or (
             self.resume_pending and self.fsm.phase is FlightPhase.HOVER)
         if (not tracking or not self.track_start_ns <= t_ns < self.track_end_ns
-                or not self._is_due("replan", t_ns, self.replan_ns)):
+                or not self._slot):
             return
         if self.neighbours.isolated:
             return
@@ -510,7 +516,7 @@ class AgentCore:
         follow its replans), and back on the course once that QP is free and it has converged onto it."""
         assert self.horizon is not None and self.separation is not None and self._course is not None
         if (self.fsm.phase is not FlightPhase.TRACK or not self.track_start_ns <= t_ns < self.track_end_ns
-                or not self._is_due("replan", t_ns, self.replan_ns) or self.failed):
+                or not self._slot or self.failed):
             return
         columns = [o for o in self._obstacles(t_ns) if o.floor_m is not None]
         if not columns and not self._avoiding:
@@ -579,7 +585,7 @@ class AgentCore:
         """A silent follower replans its transfer to its park point around the others' plans (the
         transfer is its x_d, the others are obstacles as for any replan; it still hears them)."""
         if (self._park_plan is None or self.separation is None or self.fsm.phase is not FlightPhase.HOVER
-                or not self._is_due("replan", t_ns, self.replan_ns)):
+                or not self._slot):
             return
         ref = self.fsm.reference
         assert ref is not None

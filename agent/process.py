@@ -3,11 +3,12 @@
 the plan, events, status and command the core returns.
 
 Lockstep inputs of tick k (t_k): ``state/<me>`` stamped t_k (or ``clock`` for a virtual leader); and,
-for a follower, every neighbour plan sent up to t_{k-1}: via netem, netem's ``ack/netem`` for t_k
+for a follower, every neighbour plan sent before t_k: via netem, netem's ``ack/netem`` for t_k
 (netem publishes it after its deliveries for t_k, on the same path); listening directly, each live
-neighbour's done marker for t_{k-1} (``cmd/<j>`` or ``ack/agent/<j>``, which that neighbour publishes
-after its plan). So the same seed gives the same run however busy the machine is. In realtime the
-agent acts on each state as it comes.
+neighbour's done marker ``done/<j>`` for the last radio slot before t_k (plans go out only in slots,
+``Scenario.plan_slot_ns``, and a robot publishes the marker after its plan of the slot: so it waits for
+a neighbour once a slot, not every tick). So the same seed gives the same run however busy the machine
+is. In realtime the agent acts on each state as it comes, and sends no done marker.
 
 What it believes (docs/security.md): fleet time only from the world's clock
 (:class:`~formflight.shell.lockstep.FleetClock`: monotonic, bounded steps, never past the run's end);
@@ -37,12 +38,12 @@ from formflight.agent.core import AgentCore, StateEstimate
 from formflight.shell.guard import plan_guard
 from formflight.shell.lockstep import (
     Liveliness,
-    MarkerGate,
     PlanGate,
     StateGate,
     TickBarrier,
     agent_name,
     fleet_clock,
+    slot_before,
 )
 from formflight.shell.runtime import (
     EventSink,
@@ -61,7 +62,6 @@ from formflight.wire.keys import Keys, parse_key
 from formflight.wire.messages import (
     Clock,
     Command,
-    CommandMarker,
     FormationChangeRequest,
     Plan,
     State,
@@ -74,9 +74,11 @@ _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be droppe
 
 __all__ = ["AgentProcessConfig", "main", "cli"]
 
-# A neighbour's cmd/<j> is only its done marker here: read as one (same checks, no setpoint arrays).
-_MARKERS = {"cmd": CommandMarker}
 _SEEN_RING = 4  # mocap states kept per robot kept clear of (a few ticks: the one before this tick is in it)
+# A quiet robot's mocap states are taken from this long before it counts as silent: 15 lockstep ticks for the
+# subscription to reach the world (it goes out before this tick's command, on the same link), so the state a
+# column starts from is the same in every run.
+_SEE_AHEAD_S = 0.15
 _STATE_MAX_B = max_payload("state")
 
 
@@ -129,31 +131,28 @@ class _Agent:
         if self.via_netem:
             subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
                                                                             else [])
-        else:  # a neighbour's done marker (its command, or a virtual leader's ack) follows its plan
+        else:  # a neighbour's done marker follows its plan of the slot
             for j in self.hears:
-                subs += [self.keys.plan(j), self.keys.cmd(j) if has_vehicle[j] else self.keys.ack(f"agent/{j}")]
+                subs += [self.keys.plan(j), self.keys.done(j)]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in subs]
-        # The mocap states of the robots it keeps clear of, kept raw (the last few, nothing decoded, the loop
-        # not woken) and read only when one falls silent: the lab's motion capture sees a dead robot too.
+        # The mocap states of the robots it keeps clear of, from when one falls quiet (_SEE_AHEAD_S before it
+        # counts as silent; 100 Hz each from every robot near would be a tenth of a follower's cost), kept raw
+        # (the last few, nothing decoded, the loop not woken) and read only while it is silent: the lab's
+        # motion capture sees a dead robot too.
         self._seen_raw: dict[int, deque[Received]] = {}
-        if self.core.separation is not None:
-            for j in self.core.listens_to:
-                if has_vehicle.get(j):
-                    ring: deque[Received] = deque(maxlen=_SEEN_RING)
-                    self._seen_raw[j] = ring
-                    self.subs.append(session.declare_subscriber(
-                        self.keys.state(j), zenoh.handlers.Callback(partial(_keep_raw, ring), indirect=False)))
+        self._seeable = {j for j in self.core.listens_to if has_vehicle.get(j)} if self.core.separation else set()
         self.pub_plan = session.declare_publisher(self.keys.plan(self.id), congestion_control=_BLOCK)
         self.pub_cmd = session.declare_publisher(self.keys.cmd(self.id), congestion_control=_BLOCK)
         self.pub_ack = session.declare_publisher(self.keys.ack(f"agent/{self.id}"), congestion_control=_BLOCK)
+        self.pub_done = session.declare_publisher(self.keys.done(self.id), congestion_control=_BLOCK)
         self.pub_status = session.declare_publisher(self.keys.status(self.id), congestion_control=_BLOCK)
         self.liveliness = Liveliness()
         self.watch = watch_alive(session, s.fleet.name, self.liveliness.on_change)
         # Inputs of tick t are complete when netem's ack for t is in (via netem), or every live
-        # neighbour's done marker for the tick before (listening directly).
+        # neighbour's done marker for the last slot before t (listening directly).
         members = (["netem"] if self.hears else []) if self.via_netem else [agent_name(j) for j in self.hears]
         self.inputs = TickBarrier(members, self.liveliness)
-        self.inputs_lag_ns = 0 if self.via_netem else self.core.tick_ns
+        self.slot_ns = s.plan_slot_ns
         self.now_ns = 0
         self.session_id = session_id(s, self.id)
         self.tolerance_ns = int(s.guard.stamp_tolerance_ms * 1e6)
@@ -162,8 +161,6 @@ class _Agent:
         self.states: StateGate[StateEstimate | None] = StateGate(tick, self.lockstep)
         self.guard = plan_guard(s, tick)
         self.gate: PlanGate[tuple[str, Plan]] = PlanGate(self.lockstep)
-        # Neighbours' done markers (cmd/<j>, listening directly) only from each one's session, one per tick.
-        self.markers = MarkerGate(tick, int(round(s.world.cmd_timeout_s * 1e9)))
         self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
         self.ticks_run = 0
@@ -181,8 +178,7 @@ class _Agent:
         ref = max(self.clock.t_ns, self.now_ns, 0)
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
-        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns,
-                     types=_MARKERS)
+        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns)
         if msg is None:
             return
         pk = parse_key(rec.key)
@@ -205,15 +201,10 @@ class _Agent:
         elif isinstance(msg, Plan):
             if msg.id != self.id:
                 self.gate.hold((rec.key, msg), msg.t_ns, msg.id)
-        elif isinstance(msg, CommandMarker):
-            v = self.markers.offer(msg.id, msg.session, msg.seq, msg.t_ns, ref + self.tolerance_ns, ref)
-            if not v:
-                self.rejects.refuse(self.now_ns, rec.key, v)
-                return
-            self.inputs.answer(agent_name(msg.id), msg.t_ns)
-        elif isinstance(msg, Clock) and pk.kind == "ack":
-            if not self.inputs.answer(pk.source, msg.t_ns, horizon_ns=ref + self.tolerance_ns):
-                self.rejects.drop(self.now_ns, rec.key, f"ack.t_ns {msg.t_ns} of {pk.source} is ahead of the fleet "
+        elif isinstance(msg, Clock) and pk.kind in ("ack", "done"):
+            who = pk.source if pk.kind == "ack" else agent_name(pk.sender)
+            if not self.inputs.answer(who, msg.t_ns, horizon_ns=ref + self.tolerance_ns):
+                self.rejects.drop(self.now_ns, rec.key, f"{pk.kind}.t_ns {msg.t_ns} of {who} is ahead of the fleet "
                                                         "clock", reason="marker_ahead")
         elif isinstance(msg, FormationChangeRequest):  # checked against the schedule by the core
             self.core.on_formation_change(FormationChange(msg.t_s, msg.transition_s, msg.shape, msg.confidence,
@@ -235,10 +226,15 @@ class _Agent:
             self.log.warning("clock offset against the world %.1f ms (bound %.0f ms): synchronise clocks "
                              "(chrony/PTP)", off_ms, bound)
 
+    def _inputs_due(self, t_ns: int) -> int:
+        """The tick whose answers complete tick t_ns's inputs: netem's of t_ns, or the neighbours' of the
+        last slot before t_ns."""
+        return t_ns if self.via_netem else slot_before(t_ns, self.slot_ns)
+
     def _inputs_complete(self, t_ns: int) -> bool:
         if not self.lockstep or self.core.is_leader:
             return True
-        return self.inputs.complete(t_ns - self.inputs_lag_ns)
+        return self.inputs.complete(self._inputs_due(t_ns))
 
     def _feed_plans(self, t_ns: int) -> None:
         """Hand the core the plans the gate lets it use at tick t_ns, stamped in lockstep with their
@@ -254,10 +250,16 @@ class _Agent:
             self.core.on_plan(m.id, poly, m.t_ns if self.lockstep else self.now_ns)
 
     def _see(self, t_ns: int) -> None:
-        """Hand the core the mocap state of each silent neighbour: the newest stamped before this tick in
-        lockstep (the world published it before this robot's own state of t_ns, on the same link: the same
-        one in every run), the newest in realtime. Decoded and checked like any message, newest first, only
-        until one will do."""
+        """Take the mocap states of each robot about to count as silent, and hand the core that of each silent
+        one: the newest stamped before this tick in lockstep (the world published it before this robot's own
+        state of t_ns, on the same link: the same one in every run), the newest in realtime. Decoded and
+        checked like any message, newest first, only until one will do."""
+        for j in self.core.silent_neighbours(t_ns, ahead_s=_SEE_AHEAD_S):
+            if j in self._seeable and j not in self._seen_raw:
+                ring: deque[Received] = deque(maxlen=_SEEN_RING)
+                self._seen_raw[j] = ring
+                self.subs.append(self.session.declare_subscriber(
+                    self.keys.state(j), zenoh.handlers.Callback(partial(_keep_raw, ring), indirect=False)))
         for j in self.core.silent_neighbours(t_ns):
             for rec in reversed(list(self._seen_raw.get(j, ()))):
                 msg = decode(rec, self.rejects, now_ns=t_ns, tolerance_ns=self.tolerance_ns)
@@ -268,13 +270,15 @@ class _Agent:
     def _run_tick(self, t_ns: int, est: StateEstimate | None) -> None:
         self.now_ns = t_ns
         self._feed_plans(t_ns)
-        if self._seen_raw:
+        if self._seeable:
             self._see(t_ns)
         out = self.core.tick(t_ns, est)
         if out.plan is not None:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,
                                                    "leader" if self.core.is_leader else "follower",
                                                    out.plan, session=self.session_id).to_bytes())
+        if out.slot and self.lockstep:  # after the slot's plan: a neighbour waiting for it may go on
+            self.pub_done.put(Clock(t_ns=t_ns, tick=t_ns // self.core.tick_ns).to_bytes())
         for kind, details in out.events:
             self.events.emit(t_ns, kind, **details)
         if out.status is not None:
@@ -312,7 +316,7 @@ class _Agent:
                 waiting_since = waiting_since or time.monotonic()
                 if time.monotonic() - waiting_since < s.fleet.lockstep_timeout_s * 0.5:
                     continue
-                to = self.inputs.timed_out(t_ns - self.inputs_lag_ns)
+                to = self.inputs.timed_out(self._inputs_due(t_ns))
                 if to is not None:
                     self.log.warning("tick %d: inputs from %s incomplete after the timeout; going on%s", t_ns,
                                      ", ".join(to.waiting),

@@ -7,12 +7,13 @@ link model's decision (success probability ρ, latency, jitter, bandwidth, outag
 Lockstep (``fleet.clock = "lockstep"``; deterministic — the same seed delivers the same messages at
 the same ticks). On ``clock`` t_k (period 1/control.rate_hz):
 
-1. wait until the done marker for t_{k-1} (``cmd/<i>`` stamped t_{k-1}, or ``ack/agent/<i>`` for a
-   virtual leader) is in from every live agent whose plans somebody takes (``Scenario.listening``: netem
+1. wait until the done marker ``done/<i>`` for the last radio slot before t_k (plans go out only in
+   slots, ``Scenario.plan_slot_ns``: so once a slot) is in from every live agent whose plans somebody
+   takes (``Scenario.listening``: netem
    subscribes to those robots' plans and markers only, and forwards along the graph's edges). Zenoh
    keeps order per publisher session along one
    path and every agent publishes its plan before its done marker, so netem then holds every plan
-   sent up to t_{k-1}. A dead agent (liveliness ``alive/agent/<i>`` gone) is not waited for; after
+   sent before t_k. A dead agent (liveliness ``alive/agent/<i>`` gone) is not waited for; after
    ``fleet.lockstep_timeout_s`` of wall time netem goes on and emits ``netem_barrier_timeout``;
 2. apply run-time config changes that are due (``netem/config``), then submit to the model every
    held plan stamped before t_k, in (t_ns, sender, arrival) order, with send time = the plan's t_ns.
@@ -57,7 +58,7 @@ import zenoh
 
 from formflight.netem.link import LinkModel
 from formflight.shell.guard import RateLimit, plan_guard
-from formflight.shell.lockstep import Liveliness, MarkerGate, PlanGate, TickBarrier, agent_name, fleet_clock
+from formflight.shell.lockstep import Liveliness, PlanGate, TickBarrier, agent_name, fleet_clock, slot_before
 from formflight.shell.runtime import (
     WAKE_KEY,
     EventSink,
@@ -73,7 +74,7 @@ from formflight.shell.runtime import (
 )
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, CommandMarker, Plan
+from formflight.wire.messages import Clock, Plan
 from formflight.wire.netem_config import NetemConfig, config_from_mapping, link_params_from_mapping
 from formflight.wire.scenario import Scenario
 
@@ -86,8 +87,6 @@ __all__ = [
     "cli",
 ]
 
-# cmd/<i> is only robot i's done marker here: read as one (same checks, no setpoint arrays).
-_MARKERS = {"cmd": CommandMarker}
 
 _NS_PER_S = 1_000_000_000
 _STRUCT_KEYS = ("link", "outage", "partition", "neighbours")
@@ -208,10 +207,10 @@ class _Netem:
         listening = s.listening()
         self.senders = sorted({j for js in listening.values() for j in js})
         subs = [self.keys.clock, self.keys.netem_config] + [self.keys.plan(j) for j in self.senders]
-        if self.lockstep:  # a virtual leader's done marker is its ack (nobody else publishes one)
-            subs += [k for j in self.senders for k in (self.keys.cmd(j), self.keys.ack(f"agent/{j}"))]
+        if self.lockstep:
+            subs += [self.keys.done(j) for j in self.senders]
         # The callback runs on Zenoh's network thread (indirect=False): with the default, every
-        # subscriber has its own Python thread, and the inbox would see plan/<i> and cmd/<i> out of
+        # subscriber has its own Python thread, and the inbox would see plan/<i> and done/<i> out of
         # the order they came in on the link — breaking the barrier of step 1.
         handler = zenoh.handlers.Callback(self.inbox.callback, indirect=False)
         self.subs = [session.declare_subscriber(k, handler) for k in subs]
@@ -223,7 +222,7 @@ class _Netem:
         self.pub_ack = session.declare_publisher(self.keys.ack("netem"), **block)
         self.liveliness = Liveliness()
         self.watch = watch_alive(session, s.fleet.name, self._on_alive)
-        # Step 1's barrier: the done marker for the previous tick of every live robot whose plans it forwards.
+        # Step 1's barrier: the done marker of the last slot of every live robot whose plans it forwards.
         self.barrier = TickBarrier([agent_name(i) for i in self.senders], self.liveliness)
         self.robot_of = {agent_name(i): i for i in self.ids}
         self.gate: PlanGate[tuple[Plan, bytes]] = PlanGate(self.lockstep)  # (plan, payload)
@@ -231,8 +230,7 @@ class _Netem:
         self.clock = fleet_clock(s, self.tick_ns)
         self.guard = plan_guard(s, self.tick_ns)
         self.config_reports = RateLimit(1_000_000_000)
-        # Done markers (cmd/<i>) count only from each agent's session, one per tick (as the world's).
-        self.markers = MarkerGate(self.tick_ns, int(round(s.world.cmd_timeout_s * 1e9)))
+        self.slot_ns = s.plan_slot_ns
         self.last_submit: dict[int, int] = {}
         self.clocks: list[Clock] = []
         self.changes: list[ConfigChange] = []
@@ -266,7 +264,7 @@ class _Netem:
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
         msg = decode(rec, self.rejects, now_ns=None if is_clock or not self.clock.started else ref,
-                     tolerance_ns=self.tolerance_ns, types=_MARKERS)
+                     tolerance_ns=self.tolerance_ns)
         if msg is None:
             return
         if is_clock:
@@ -281,15 +279,9 @@ class _Netem:
         horizon = ref + self.tolerance_ns if self.clock.started else None
         if isinstance(msg, Plan):
             self._on_plan(rec, msg)
-        elif isinstance(msg, CommandMarker):
-            v = self.markers.offer(msg.id, msg.session, msg.seq, msg.t_ns, horizon, ref)
-            if not v:
-                self.rejects.refuse(self.now_ns, rec.key, v)
-                return
-            self.barrier.answer(agent_name(msg.id), msg.t_ns)
-        elif pk.kind == "ack" and pk.sender is not None:
+        elif pk.kind == "done":
             if not self.barrier.answer(agent_name(pk.sender), msg.t_ns, horizon_ns=horizon):
-                self.rejects.drop(self.now_ns, rec.key, f"ack.t_ns {msg.t_ns} of agent {pk.sender} is ahead of the "
+                self.rejects.drop(self.now_ns, rec.key, f"done.t_ns {msg.t_ns} of agent {pk.sender} is ahead of the "
                                                         "fleet clock", reason="marker_ahead")
 
     def _on_plan(self, rec: Received, plan: Plan) -> None:
@@ -392,10 +384,11 @@ class _Netem:
 
     # ------------------------------------------------------------------ lockstep
     def _barrier(self, clock: Clock) -> None:
-        """Step 1: every live agent's done marker for t_{k-1} is in (or the wall-clock timeout passed)."""
+        """Step 1: every live agent's done marker for the last slot before t_k is in (or the wall-clock
+        timeout passed)."""
         if clock.tick == 0:
             return
-        prev = clock.t_ns - self.tick_ns
+        prev = slot_before(clock.t_ns, self.slot_ns)
         deadline = time.monotonic() + self.s.fleet.lockstep_timeout_s
         while not self.stop.is_set() and not self.barrier.complete(prev):
             left = deadline - time.monotonic()

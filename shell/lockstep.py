@@ -8,7 +8,8 @@ decide every tick, and each has one answer here:
 * **Who must answer tick t** (:class:`TickBarrier`): every member that is alive, or was never seen
   yet and has not timed out once — and whose latest done marker is older than t. The world's members
   are the agents (a ``cmd/<i>`` or ``ack/agent/<i>`` stamped t answers tick t); netem's are the agents
-  too (their done markers for t_{k-1} mean netem holds every plan sent before t_k); a follower's are
+  too (their ``done/<i>`` for the last radio slot before t_k mean netem holds every plan sent before t_k:
+  plans go out only in slots, :func:`slot_before`); a follower's are
   its neighbours (listening directly) or netem (``ack/netem`` for t_k, after netem's deliveries).
 * **When a participant counts** (:class:`Liveliness`): it appears with its liveliness token and is
   gone when the token goes (a dead or cut-off process); a member never seen alive is waited for until
@@ -47,9 +48,16 @@ from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 __all__ = ["Liveliness", "DoneMarkers", "TickBarrier", "BarrierTimeout", "PlanGate", "agent_name", "Verdict",
-           "FleetClock", "Sessions", "CommandGate", "MarkerGate", "StateGate", "ACCEPT", "fleet_clock"]
+           "FleetClock", "Sessions", "CommandGate", "StateGate", "ACCEPT", "fleet_clock", "slot_before"]
 
 T = TypeVar("T")
+
+
+def slot_before(t_ns: int, slot_ns: int) -> int:
+    """The last radio slot strictly before fleet time ``t_ns`` (slots at whole multiples of ``slot_ns``).
+    Plans go out only in slots, so the plans a robot may use at t_ns (those sent before it) are all in
+    once each neighbour's ``done/<j>`` for this slot is: a neighbour is waited for once a slot."""
+    return ((t_ns - 1) // slot_ns) * slot_ns
 
 
 def agent_name(robot_id: int) -> str:
@@ -398,22 +406,6 @@ class CommandGate:
             return Verdict(False, "off_airborne", f"Command.mode 'off' of robot {robot} while its vehicle is airborne",
                            answered=True)
         return ACCEPT
-
-
-class MarkerGate:
-    """Which ``cmd/<i>`` a lockstep participant other than the world (netem, a follower listening
-    directly) counts as agent i's done marker: never beyond the clock it believes plus its tolerance
-    (``marker_ahead``: a marker at 2^62 would stop its barrier from ever waiting for i again), and only
-    from i's session, one per tick (:class:`Sessions`, strict time)."""
-
-    def __init__(self, tick_ns: int, takeover_ns: int) -> None:
-        self.sessions = Sessions(tick_ns, takeover_ns, strict_time=True)
-
-    def offer(self, robot: int, session: int, seq: int, t_ns: int, horizon_ns: int | None, now_ns: int) -> Verdict:
-        if horizon_ns is not None and t_ns > horizon_ns:
-            return _refuse("marker_ahead", f"Command.t_ns {t_ns} of robot {robot} is ahead of the fleet clock "
-                                           f"({horizon_ns})")
-        return self.sessions.offer(robot, session, seq, t_ns, now_ns)
 
 
 class StateGate:

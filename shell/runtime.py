@@ -9,7 +9,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -250,21 +250,18 @@ class Rejects:
 
 
 def decode(rec: Received, rejects: Rejects, now_ns: int | None = None,
-           tolerance_ns: int = FUTURE_TOLERANCE_NS, types: Mapping[str, type] | None = None) -> Any | None:
+           tolerance_ns: int = FUTURE_TOLERANCE_NS) -> Any | None:
     """Decode a received payload by its key's kind, checking the sender id against the key: first the
     contract's size limit and map test (:func:`~formflight.wire.messages.precheck`), then the message's
     own validation, then (given ``now_ns``, the receiver's fleet time) a stamp at most ``tolerance_ns``
     ahead of it.
-
-    ``types``: a receiver's own reading of some kinds (e.g. ``{"cmd": CommandMarker}``: same checks,
-    fewer objects), else :data:`~formflight.wire.messages.MESSAGE_TYPES`.
 
     Returns the message, or None after counting the drop (never raises for bad input).
     """
     reason = "malformed"
     try:
         pk = parse_key(rec.key)
-        cls = (types or MESSAGE_TYPES).get(pk.kind) or MESSAGE_TYPES.get(pk.kind)
+        cls = MESSAGE_TYPES.get(pk.kind)
         if cls is None:
             raise WireError(f"no message type for key kind {pk.kind!r}")
         why = precheck(pk.kind, rec.payload)

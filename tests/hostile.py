@@ -190,6 +190,7 @@ class Hostile:
         elif case == "ack_far":
             self.put(case, "ack/netem", Clock(t_ns=2**62 // TICK * TICK, tick=2**62 // TICK).to_bytes())
             self.put(case, "ack/agent/1", Clock(t_ns=t + 500 * TICK, tick=t // TICK + 500).to_bytes())
+            self.put(case, "done/3", Clock(t_ns=t + 500 * TICK, tick=t // TICK + 500).to_bytes())
         elif case == "huge_events":
             for huge in self.huge:  # the seven messages that added 216 MB to the MCAP
                 self.put(case, "event/x", huge)

@@ -51,6 +51,9 @@ _RUNS: dict[str, tuple[str, list[str]]] = {
     "rho1": ("formation.toml", _network(1.0)),
     "rho0.4": ("formation.toml", _network(0.4)),
     "failure": ("formation.toml", [*_network(1.0), f'failure=[{{robot = 2, t_s = {_FAIL_T_S}, kind = "silent"}}]']),
+    # Fig. 7 over the loss's realisations (the extended suite): fleet.seed draws netem's losses (and the lab's
+    # draughts and unit spread, which move the ρ = 1 decay by < 0.2 %: 0.681 / 0.680 s at seeds 1 / 2).
+    **{f"rho0.4-seed{k}": ("formation.toml", [*_network(0.4), f"fleet.seed={k}"]) for k in (2, 3, 4, 5)},
 }
 
 
@@ -136,22 +139,44 @@ def test_fig6_shape_error_stays_flat_while_tracking_error_grows(fleet):
     assert abs(ss / ts) < 0.5 and abs(sa / ta) < 0.5
 
 
+def _fig7(fits: dict) -> str:
+    return ", ".join(f"{n}: τ {f['tau_s']:.3f} s, {f['e0_m'] * 100:.1f} → {f['e_end_m'] * 100:.2f} cm"
+                     for n, f in fits.items())
+
+
 @pytest.mark.timeout(600)
 def test_fig7_decay_time_is_the_same_for_every_rho(fleet):
-    """Fig. 7: the formation's shape error from a large initial error decays at the same rate at ρ = 0.4 as at
-    ρ = 1 (τ of A·exp(−t/τ) + C, the report's formation_decay). Measured τ 0.681 s and 0.746 s: max/min 1.095,
-    asserted below 1.14 (1.5x the spread; the report's "same rate" is within 1.5). Both converge: 71.1 cm →
-    0.49 cm and 0.75 cm (asserted below 1.5 cm)."""
+    """Fig. 7: the formation's shape error from a large initial error decays at ρ = 0.4 about as fast as at ρ = 1
+    (τ of A·exp(−t/τ) + C, the report's formation_decay), and converges. One realisation of the losses (seed 1):
+    measured τ 0.681 s and 1.050 s, max/min 1.541, asserted below 1.81 (1.5x the spread); 71.1 cm → 0.49 cm
+    and 2.26 cm (asserted below 3.4 cm). The decay at ρ = 0.4 depends on which plans are lost: τ 0.77-1.05 s
+    over five seeds (the extended suite's test below holds the paper's claim on their mean). Before stop 18
+    this realisation gave 0.746 s — the ground hold went out 5x as often then, shifting every later loss
+    draw (docs/performance.md); the flight itself is the same to the bit."""
     fits = {n: formation_decay(fleet(n)) for n in ("rho1", "rho0.4")}
     taus = np.array([f["tau_s"] for f in fits.values()])
     ratio = taus.max() / taus.min()
-    print("Fig. 7: " + ", ".join(f"ρ={f['rho']:g}: τ {f['tau_s']:.3f} s, {f['e0_m'] * 100:.1f} → "
-                                  f"{f['e_end_m'] * 100:.2f} cm" for f in fits.values())
-          + f"; max/min τ {ratio:.3f}", file=sys.stderr)
-    assert np.all(np.isfinite(taus)) and ratio < 1.0 + 1.5 * 0.095
-    assert np.all((taus > 0.45) & (taus < 1.1))
+    print(f"Fig. 7: {_fig7(fits)}; max/min τ {ratio:.3f}", file=sys.stderr)
+    assert np.all(np.isfinite(taus)) and ratio < 1.0 + 1.5 * 0.541
+    assert np.all((taus > 0.45) & (taus < 1.6))
     for f in fits.values():
-        assert f["e_end_m"] < 0.015 < 0.25 * f["e0_m"]
+        assert f["e_end_m"] < 0.034 < 0.25 * f["e0_m"]
+
+
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
+@pytest.mark.timeout(900)
+def test_fig7_the_same_decay_over_five_realisations_of_the_losses(fleet):
+    """Fig. 7 over the losses' realisations: at ρ = 0.4, seeds 1-5, against ρ = 1. Measured τ 1.050, 1.036, 0.944,
+    0.817, 0.766 s against 0.681 s: the mean's ratio 1.355, asserted below 1.5 (the report's "same rate"; the
+    paper: "the same decay rate ... regardless of the rate of communications failure" — here within 1.5, slower
+    by a third on average); every seed converges (end 0.32-2.26 cm, asserted below 3.4 cm)."""
+    base = formation_decay(fleet("rho1"))
+    fits = {n: formation_decay(fleet(n)) for n in ("rho0.4", *(f"rho0.4-seed{k}" for k in (2, 3, 4, 5)))}
+    taus = np.array([f["tau_s"] for f in fits.values()])
+    print(f"Fig. 7 over seeds: ρ = 1 τ {base['tau_s']:.3f} s; {_fig7(fits)}; mean τ / τ(ρ = 1) "
+          f"{taus.mean() / base['tau_s']:.3f}", file=sys.stderr)
+    assert np.all(np.isfinite(taus)) and taus.mean() / base["tau_s"] < 1.5
+    assert all(f["e_end_m"] < 0.034 < 0.25 * f["e0_m"] for f in fits.values())
 
 
 @pytest.mark.timeout(600)

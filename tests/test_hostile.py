@@ -55,7 +55,7 @@ _VALUES = st.one_of(st.integers(-2**63, 2**64 - 1), st.floats(), st.text(max_siz
                     st.none(), st.booleans(), st.sampled_from(["off", "attitude", "rotor", "leader", "follower"]))
 _KEYS = ["clock", "state/1", "state/2", "state/3", "state/4", "cmd/1", "cmd/2", "cmd/3", "cmd/4", "plan/1", "plan/2",
          "plan/3", "plan/4", "rx/2/plan/1", "rx/3/plan/1", "rx/4/plan/3", "rx/1/plan/2", "ack/netem", "ack/agent/1",
-         "ack/agent/2", "netem/config", "status/2", "truth/1", "event/x", "event/world"]
+         "ack/agent/2", "done/1", "done/3", "netem/config", "status/2", "truth/1", "event/x", "event/world"]
 
 
 def _shaped(suffix: str):
@@ -80,7 +80,7 @@ def _shaped(suffix: str):
             "coeffs": st.lists(st.lists(st.lists(st.floats(-100, 100, width=32), min_size=8, max_size=8), min_size=4,
                                         max_size=4), min_size=n, max_size=n),
             "session": st.integers(0, 2**64 - 1)}))
-    if kind in ("clock", "ack"):
+    if kind in ("clock", "ack", "done"):
         return st.fixed_dictionaries({"t_ns": t, "tick": st.integers(0, 2**62), "epoch_ns": st.integers(0, 2**63)})
     return st.dictionaries(st.sampled_from(_FIELDS), _VALUES, max_size=8)
 
@@ -240,14 +240,14 @@ def _receivers(suffix: str) -> list[str]:
         return [f"agent/{pk.sender}"]
     if k == "cmd" or (k == "ack" and pk.source.startswith("agent/")):
         # Traffic follows the graph (issue 11): the world takes its vehicles' cmd/<j> and its virtual
-        # leaders' ack/agent/<j> by name, netem both of the robots somebody hears.
+        # leaders' ack/agent/<j> by name.
         scen = load_scenario(FORMATION, list(HOSTILE_SETS))
         j = pk.sender if k == "cmd" else int(pk.source.split("/", 1)[1])
         r = next((r for r in scen.robot if r.id == j), None)
-        if r is None:
-            return []
-        heard = {i for js in scen.listening().values() for i in js}
-        return ([] if r.has_vehicle != (k == "cmd") else ["world"]) + (["netem"] if j in heard else [])
+        return [] if r is None or r.has_vehicle != (k == "cmd") else ["world"]
+    if k == "done":  # the slots' done markers of the robots somebody hears: netem's (the agents hear via netem)
+        scen = load_scenario(FORMATION, list(HOSTILE_SETS))
+        return ["netem"] if pk.sender in {i for js in scen.listening().values() for i in js} else []
     if k == "plan" or k == "netem/config":
         return ["netem"]
     if k == "rx":  # the leader listens to no plan

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 
-from formflight.shell.lockstep import DoneMarkers, Liveliness, PlanGate, TickBarrier, agent_name
+from formflight.shell.lockstep import DoneMarkers, Liveliness, PlanGate, TickBarrier, agent_name, slot_before
 from formflight.wire.keys import parse_key
 
 MS = 1_000_000
@@ -26,6 +26,18 @@ def test_names_and_keys_agree():
     pk = parse_key("formflight/f/ack/netem")
     assert (pk.source, pk.sender) == ("netem", None)
     assert parse_key("formflight/f/alive/agent/12").sender == 12
+    pk = parse_key("formflight/f/done/4")
+    assert (pk.kind, pk.sender) == ("done", 4)
+
+
+def test_a_neighbour_is_waited_for_once_a_slot():
+    """Plans go out only in slots (50 ms: 5 ticks): the inputs of tick t are complete with the done markers
+    of the last slot strictly before t — so the first tick after a slot waits, the next four do not."""
+    slot = 5 * TICK
+    assert [slot_before(k * TICK, slot) // TICK for k in range(12)] == [-5, 0, 0, 0, 0, 0, 5, 5, 5, 5, 5, 10]
+    b = TickBarrier(["agent/2"], _fleet("agent/2"))
+    b.answer("agent/2", 0)  # its marker of the slot at t = 0
+    assert [b.complete(slot_before(k * TICK, slot)) for k in range(1, 8)] == [True] * 5 + [False] * 2
 
 
 def test_barrier_opens_when_every_live_member_answered():

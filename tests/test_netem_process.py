@@ -31,7 +31,7 @@ from formflight.shell.transport import (
 )
 from formflight.tools.mcaplog import iter_messages, load_msgpack
 from formflight.wire.keys import Keys
-from formflight.wire.messages import Clock, Command, Event, Plan
+from formflight.wire.messages import Clock, Event, Plan
 from formflight.wire.scenario import load_scenario
 from tests.conftest import SCENARIOS, wait_for_file
 
@@ -133,11 +133,14 @@ def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path)
                 s.declare_subscriber(keys.event("netem"), handler)]
         tokens = {i: declare_alive(s, fleet, f"agent/{i}") for i in (1, 2, 3, 4)}
         pub = {k: s.declare_publisher(k) for k in
-               [keys.clock, keys.netem_config, keys.ack("agent/1")] + [keys.plan(i) for i in (1, 2, 3, 4)]
-               + [keys.cmd(i) for i in (1, 2, 3, 4)]}
+               [keys.clock, keys.netem_config] + [keys.plan(i) for i in (1, 2, 3, 4)]
+               + [keys.done(i) for i in (1, 2, 3, 4)]}
         proc = children.start(["-m", "formflight.netem.process", "--scenario", str(FORMATION), "--connect", ep,
                                "--set", f'fleet.name="{fleet}"', "--set", "netem.success_prob=1.0",
-                               "--set", "fleet.lockstep_timeout_s=20", "--set", ALL_TO_ALL], log=tmp_path / "netem.log")
+                               "--set", "fleet.lockstep_timeout_s=20", "--set", ALL_TO_ALL,
+                               # a radio slot of one tick: each tick's barrier is the tick before (the slots'
+                               # grid itself: tests/test_lockstep.py, and the fleets of every e2e test)
+                               "--set", "formation.replan_hz=100"], log=tmp_path / "netem.log")
         wait_alive(s, fleet, ["netem"], 30)
 
         def clock(k: int) -> None:
@@ -145,7 +148,7 @@ def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path)
 
         def done(k: int, robots=(1, 2, 3, 4)) -> None:
             for i in robots:
-                pub[keys.cmd(i)].put(Command(id=i, seq=k + 1, t_ns=k * TICK, mode="off").to_bytes())
+                pub[keys.done(i)].put(Clock(t_ns=k * TICK, tick=k).to_bytes())
 
         def tick_and_ack(k: int) -> list[tuple[str, bytes]]:
             """Clock k; everything netem published for tick k up to and including its ack."""
@@ -216,13 +219,12 @@ def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path)
         assert len(applied) == 1 and applied[0].t_ns == 5 * TICK and applied[0].details["given"] == ["delay_ms"]
         assert applied[0].details["config"]["delay_ms"] == 25.0
 
-        # a dead agent is not waited for: robot 4 retires; a virtual leader's ack counts as done
+        # a dead agent is not waited for: robot 4 retires
         tokens.pop(4).undeclare()
         time.sleep(0.3)  # liveliness DELETE propagation; the barrier timeout is 20 s, so a miss would show
         done(7)
         tick_and_ack(8)
-        done(8, robots=(2, 3))
-        pub[keys.ack("agent/1")].put(Clock(t_ns=8 * TICK, tick=8).to_bytes())
+        done(8, robots=(1, 2, 3))
         t0 = time.monotonic()
         tick_and_ack(9)
         assert time.monotonic() - t0 < 5.0, "netem waited for a dead agent"
@@ -333,7 +335,9 @@ def test_formation_at_rho_04_delivers_04_per_link_and_keeps_its_shape(children, 
     t0 = int((scen.leader.start_s + 2.0) * 1e9)
     rms = _shape_rms(mcap, scen, t0, scen.duration_ns)
     print(f"shape error RMS {rms * 100:.2f} cm from {t0 / 1e9:.1f} s", file=sys.stderr)
-    assert rms < 0.017  # 1.12 cm measured (lab plant)
+    # 3.67 cm measured (lab plant, seed 1); over seeds 1-5 1.05-3.67 cm: which plans are lost decides it (this
+    # seed gave 1.12 cm before stop 18, when the ground hold went out 5x as often and shifted every later draw)
+    assert rms < 0.055
 
 
 @pytest.mark.timeout(240)

@@ -44,6 +44,21 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     assert len(ends) == n and all(e["details"]["ticks"] == int(scen.duration_ns // 10_000_000) + 1 for e in ends)
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
+    # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
+    # follower's busiest second exceeds the paper's 57.6 kbps radio (54.3 measured at N = 16), nor the leader's
+    # mean over the track (56.2); the leader's busiest second on this fast 5 s course is over it (74.3 kbps:
+    # 0.93 kB plans, a 3 s window of a short course, at 10 Hz; docs/performance.md).
+    slot = scen.plan_slot_ns
+    slots = scen.duration_ns // slot + 1
+    for r in scen.robot:
+        sent = np.asarray(run.plan_bytes_t[r.id], dtype=np.int64)
+        assert sent.size and not np.any(sent % slot), (r.id, sorted(set((sent % slot).tolist())))
+        assert summ["messages_per_key"][f"formflight/{scen.fleet.name}/done/{r.id}"] == slots, r.id
+        radio = summ["robots"][str(r.id)]
+        if r.role == "follower":
+            assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
+        else:
+            assert radio["radio_kbps_track"] <= 57.6 and radio["radio_kbps_peak_1s"] < 80.0, (r.id, radio)
     # Every follower holds its place against the robots it hears, in the track window less its first 1.5 s.
     t0 = int((scen.leader.start_s + 1.5) * _NS)
     t1 = int(scen.track_end_s * _NS)

@@ -178,7 +178,8 @@ def test_acl_gives_each_robot_only_its_own_keys():
     rules = {r["id"]: r for r in acl["rules"]}
     assert acl["default_permission"] == "deny"
     assert rules["agent-3-put"]["key_exprs"] == [f"formflight/{FLEET}/{k}" for k in
-                                                 ("plan/3", "cmd/3", "status/3", "event/agent/3", "ack/agent/3")]
+                                                 ("plan/3", "done/3", "cmd/3", "status/3", "event/agent/3",
+                                                  "ack/agent/3")]
     assert rules["agent-3-alive"]["key_exprs"] == [f"formflight/{FLEET}/alive/agent/3"]
     own = [p for p in acl["policies"] if p["subjects"] == ["agent-3"]]
     assert own == [{"rules": ["agent-3-put", "agent-3-alive"], "subjects": ["agent-3"]}]

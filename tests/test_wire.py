@@ -355,24 +355,3 @@ def test_fast_decoding_gives_the_readers_verdict_and_message(cls, changes, expec
         mp.setattr(wm, "_fast", lambda kind, data: None)
         slow = outcome()
     assert fast == slow
-
-
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(changes=st.dictionaries(
-    st.sampled_from(["id", "t_ns", "seq", "mode", "session", "thrust", "q_d", "w_d", "f", "extra"]),
-    st.one_of(_ODD, st.just("DELETE")), max_size=3), expect=st.sampled_from([None, 3, 4]))
-def test_a_command_read_as_a_done_marker_gets_the_commands_verdict(changes, expect):
-    """CommandMarker (what netem and a follower listening directly read of cmd/<j>) takes a payload exactly
-    when Command takes it, with the same id, seq, stamp, mode and session, and raises the same error otherwise."""
-    from formflight.wire.messages import CommandMarker
-
-    data = _changed(_GOOD[Command], changes)
-
-    def outcome(read):
-        try:
-            m = read(data, expect_id=expect)
-            return "ok", (m.id, m.seq, m.t_ns, m.mode, m.session)
-        except WireError as e:
-            return "error", str(e)
-
-    assert outcome(CommandMarker.from_bytes) == outcome(Command.from_bytes)

@@ -143,7 +143,7 @@ def _own_keys(name: str, leader: int = 1) -> tuple[list[str], list[str]]:
     if name.startswith("agent-"):
         i = name[6:]
         change = ["formation/change"] if i == str(leader) else []
-        return ([f"plan/{i}", f"cmd/{i}", f"status/{i}", f"event/agent/{i}", f"ack/agent/{i}", *change],
+        return ([f"plan/{i}", f"done/{i}", f"cmd/{i}", f"status/{i}", f"event/agent/{i}", f"ack/agent/{i}", *change],
                 [f"alive/agent/{i}"])
     if name == "operator":
         return (["formation/change"], [])
@@ -163,7 +163,7 @@ def acl_config(fleet: str, agents: int, observers: Sequence[str] = (), leader: i
 
     Every fleet member may subscribe to and receive anything under ``formflight/<fleet>/**``; each
     may *publish* (put/delete at the router's ingress) and declare liveliness tokens only on its own
-    keys: robot i on ``plan/i``, ``cmd/i``, ``status/i``, ``event/agent/i``, ``ack/agent/i`` and
+    keys: robot i on ``plan/i``, ``done/i``, ``cmd/i``, ``status/i``, ``event/agent/i``, ``ack/agent/i`` and
     ``alive/agent/i``; ``formation/change`` only the leader's agent and the operator. A put that no rule
     allows is dropped by the router, unseen by everyone else. ``observers`` (e.g. the launcher) may only read.
     """

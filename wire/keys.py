@@ -56,6 +56,11 @@ class Keys:
     def plan(self, i: int | str) -> str:
         return f"{self.prefix}/plan/{i}"
 
+    def done(self, i: int | str) -> str:
+        """Lockstep: robot ``i`` has sent every plan of the radio slot stamped in the payload (a Clock),
+        published after that slot's plan (Scenario.plan_slot_ns; docs/wire.md)."""
+        return f"{self.prefix}/done/{i}"
+
     def rx_plan(self, receiver: int | str, sender: int | str) -> str:
         """A plan from ``sender`` as netem delivered it to ``receiver``."""
         return f"{self.prefix}/rx/{receiver}/plan/{sender}"
@@ -97,7 +102,7 @@ def parse_key(key: str) -> ParsedKey:
     if len(parts) < 3 or parts[0] != ROOT:
         raise ValueError(f"key {key!r} is not under {ROOT}/<fleet>/")
     fleet, kind, rest = parts[1], parts[2], parts[3:]
-    if kind in ("state", "truth", "cmd", "plan", "status") and len(rest) == 1:
+    if kind in ("state", "truth", "cmd", "plan", "done", "status") and len(rest) == 1:
         return ParsedKey(fleet, kind, sender=_int_id(rest[0], key))
     if kind == "rx" and len(rest) == 3 and rest[1] == "plan":
         return ParsedKey(fleet, kind, sender=_int_id(rest[2], key), receiver=_int_id(rest[0], key))

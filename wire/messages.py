@@ -30,7 +30,6 @@ __all__ = [
     "Event",
     "FormationChangeRequest",
     "MESSAGE_TYPES",
-    "CommandMarker",
     "COMMAND_MODES",
     "PLAN_ROLES",
     "PLAN_MAX_SEGMENTS",
@@ -53,7 +52,7 @@ _U64 = 2**64
 # bounds above is 1024 × 4 × 12 float32 (5 B each) ≈ 246 KB; an event holds at most a scenario with
 # 1 024 keyframes or a fleet's netem statistics.
 MAX_PAYLOAD_BYTES: dict[str, int] = {
-    "clock": 256, "ack": 256, "state": 1024, "truth": 1024, "cmd": 1024, "plan": 320 * 1024,
+    "clock": 256, "ack": 256, "done": 256, "state": 1024, "truth": 1024, "cmd": 1024, "plan": 320 * 1024,
     "rx": 320 * 1024, "status": 16 * 1024, "event": 1024 * 1024, "netem/config": 64 * 1024,
 }
 _MAX_PAYLOAD_OTHER = 64 * 1024
@@ -467,34 +466,6 @@ class Command:
         return cls(**vals)
 
 
-@dataclass(frozen=True)
-class CommandMarker:
-    """What a lockstep participant other than the world (netem, a follower listening directly) reads of
-    ``cmd/<i>``: that robot i answered tick ``t_ns`` — its id, session, seq, stamp and mode. The payload
-    is checked exactly as :meth:`Command.from_bytes` checks it (same verdict, same error), but the
-    setpoint arrays are not built (issue 11: three frozen numpy arrays per neighbour per tick were a
-    sixth of a follower's decoding)."""
-
-    KIND: ClassVar[str] = "cmd"
-    id: int
-    seq: int
-    t_ns: int
-    mode: str
-    session: int = 0
-
-    @classmethod
-    def from_bytes(cls, data: bytes, expect_id: int | None = None) -> CommandMarker:
-        m = _fast("cmd", data)
-        if m is not None and _id_ok(m.id, expect_id) and m.seq >= 0 and m.t_ns >= 0 and _session_ok(m) and (
-                (m.mode == "attitude" and m.thrust is not _UNSET and m.q_d is not _UNSET and m.w_d is not _UNSET
-                 and _finite((m.thrust,), m.q_d, m.w_d) and m.thrust >= 0 and _unit(m.q_d) is not None)
-                or (m.mode == "rotor" and m.f is not _UNSET and _finite(m.f) and min(m.f) >= 0)
-                or m.mode == "off"):
-            return cls(m.id, m.seq, m.t_ns, m.mode, 0 if m.session is _UNSET else m.session)
-        c = Command.from_bytes(data, expect_id)  # the reader: takes what it takes, raises what it raises
-        return cls(c.id, c.seq, c.t_ns, c.mode, c.session)
-
-
 @dataclass(frozen=True, eq=False)
 class Plan:
     """``plan/<i>`` (and ``rx/<j>/plan/<i>``): a robot's trajectory as polynomial pieces (paper Sect. 4).
@@ -733,6 +704,6 @@ class FormationChangeRequest:
 
 
 MESSAGE_TYPES: dict[str, type] = {
-    "clock": Clock, "ack": Clock, "state": State, "truth": Truth, "cmd": Command, "plan": Plan, "rx": Plan,
-    "status": Status, "event": Event, "formation/change": FormationChangeRequest,
+    "clock": Clock, "ack": Clock, "done": Clock, "state": State, "truth": Truth, "cmd": Command, "plan": Plan,
+    "rx": Plan, "status": Status, "event": Event, "formation/change": FormationChangeRequest,
 }

@@ -641,6 +641,19 @@ class Scenario:
     def duration_ns(self) -> int:
         return int(round(self.duration_s * 1e9))
 
+    @property
+    def tick_ns(self) -> int:
+        """The control tick (ns): 1 / control.rate_hz, the lockstep's step of fleet time."""
+        return int(round(1e9 / self.control.rate_hz))
+
+    @property
+    def plan_slot_ns(self) -> int:
+        """The radio's slot (ns): plans go on the radio only at the ticks of this grid of fleet time, and in
+        lockstep each slot is closed by the robot's done marker ``done/<i>`` (docs/wire.md). A follower's
+        replan period (1 / formation.replan_hz); without a [formation], the leader's rebroadcast period."""
+        hz = self.formation.replan_hz if self.formation is not None else self.leader.rebroadcast_hz
+        return int(round(1e9 / hz))
+
     def shape_vector(self, i: int) -> np.ndarray:
         """s_1i, from the leader to robot i (zeros for the leader)."""
         if i == self.leader_id or self.formation is None:
@@ -735,6 +748,15 @@ def _check_scenario(s: Scenario) -> None:
                             f"timeout (world.cmd_timeout_s = {s.world.cmd_timeout_s} s)")
     if period_s > s.duration_s:
         raise ScenarioError(f"control.rate_hz: a period of {period_s:g} s gives no tick in a {s.duration_s} s run")
+    slot_key = "formation.replan_hz" if s.formation is not None else "leader.rebroadcast_hz"
+    if s.plan_slot_ns % s.tick_ns:
+        raise ScenarioError(f"{slot_key}: plans go out on a grid of whole control ticks; 1 / {slot_key} = "
+                            f"{s.plan_slot_ns * 1e-9:g} s is not a multiple of 1 / control.rate_hz = {period_s:g} s")
+    rebroadcast_ns = int(round(1e9 / s.leader.rebroadcast_hz))
+    if rebroadcast_ns % s.plan_slot_ns:
+        raise ScenarioError(f"leader.rebroadcast_hz: the leader re-sends its course on the radio's slots; "
+                            f"1 / leader.rebroadcast_hz = {rebroadcast_ns * 1e-9:g} s is not a multiple of "
+                            f"1 / {slot_key} = {s.plan_slot_ns * 1e-9:g} s")
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
