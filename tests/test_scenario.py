@@ -72,7 +72,6 @@ def test_bad_values_refused_with_their_path(override, path):
          "formation.confidence row 4"),
         ("formation.replan_hz=0", "formation.replan_hz: must be > 0"),
         ("formation.replan_hz=30", "formation.replan_hz: plans go out on a grid of whole control ticks"),
-        ("leader.rebroadcast_hz=15", "leader.rebroadcast_hz: the leader re-sends its course on the radio's slots"),
         ("netem.success_prob=1.5", "netem.success_prob"),
         ("netem.bogus=1", "netem.bogus"),
     ],

@@ -749,14 +749,9 @@ def _check_scenario(s: Scenario) -> None:
     if period_s > s.duration_s:
         raise ScenarioError(f"control.rate_hz: a period of {period_s:g} s gives no tick in a {s.duration_s} s run")
     slot_key = "formation.replan_hz" if s.formation is not None else "leader.rebroadcast_hz"
-    if s.plan_slot_ns % s.tick_ns:
+    if s.plan_slot_ns % s.tick_ns:  # (else two neighbours' slots fall on different ticks and wait for each other)
         raise ScenarioError(f"{slot_key}: plans go out on a grid of whole control ticks; 1 / {slot_key} = "
                             f"{s.plan_slot_ns * 1e-9:g} s is not a multiple of 1 / control.rate_hz = {period_s:g} s")
-    rebroadcast_ns = int(round(1e9 / s.leader.rebroadcast_hz))
-    if rebroadcast_ns % s.plan_slot_ns:
-        raise ScenarioError(f"leader.rebroadcast_hz: the leader re-sends its course on the radio's slots; "
-                            f"1 / leader.rebroadcast_hz = {rebroadcast_ns * 1e-9:g} s is not a multiple of "
-                            f"1 / {slot_key} = {s.plan_slot_ns * 1e-9:g} s")
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
