@@ -17,7 +17,8 @@ replans its transfer to its park point around the others' plans.
 from __future__ import annotations
 
 import math
-from bisect import insort
+from bisect import bisect_left, insort
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +56,10 @@ _TOUCHDOWN_MARGIN_M = 0.15
 _BROADCAST_SPAN_S = 3.0
 # A leader goes back onto its course when its replan has converged this close (m, m/s): no step in its reference.
 _BACK_ON_COURSE = 0.002
+
+
+_SOLVE_WINDOW = 10_000  # solve times the status percentiles are over (8 min of replans at 20 Hz)
+_END_SOLVES = 2_000  # the last solve times agent_end reports
 
 
 def _floats(x) -> list[float]:
@@ -188,9 +193,13 @@ class AgentCore:
             takeoff_at_ns=int(round(sch.takeoff_at_s * _NS)), takeoff_s=sch.takeoff_s, goto_s=sch.goto_s,
             track_start_ns=self.track_start_ns, track_end_ns=self.track_end_ns,
             hover_s=sch.hover_s, land_s=sch.land_s))
-        self.solve_s: list[float] = []
-        self._solve_sorted: list[float] = []  # solve_s sorted, for the status percentiles
-        self.solve_cpu_s: list[float] = []  # the follower's QPs in CPU time (a loaded host preempts the wall clock)
+        # Solve times (s) of the last _SOLVE_WINDOW plans, so an hour's flight holds no more than a minute's;
+        # solve_s also kept sorted, for the status percentiles.
+        self.solve_s: deque[float] = deque(maxlen=_SOLVE_WINDOW)
+        self._solve_sorted: list[float] = []
+        self.solves = 0  # every plan solved, the window's or not
+        self.solve_cpu_s: deque[float] = deque(maxlen=_END_SOLVES)  # the follower's QPs in CPU time (a loaded
+        # host preempts the wall clock)
         self.plan_seq = 0
         self.last_plan: PiecewisePolynomial | None = None  # the plan this robot tracks (and broadcasts)
         self.transmitting = True
@@ -206,7 +215,7 @@ class AgentCore:
                                   max_speed_mps=s.leader.max_speed_mps, max_accel_mps2=s.leader.max_accel_mps2)
             self.minsnap = MinimumSnapPlanner(opts)
             self.last_plan = self.minsnap.plan(kf, s.leader.duration_s, t0_ns=self.track_start_ns)
-            self.solve_s.append(self.minsnap.last_solve_s)
+            self._record_solve(self.minsnap.last_solve_s)
             self.rebroadcast_ns = int(round(_NS / s.leader.rebroadcast_hz))
         f = s.formation
         self.schedule = s.shape_schedule() if f is not None else None
@@ -251,7 +260,7 @@ class AgentCore:
         self._seen: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # silent neighbours on the mocap
         self.separation_counts = {"constrained": 0, "infeasible": 0, "way_out": 0}
         self._infeasible_run = 0
-        self.constrained_solve_s: list[float] = []
+        self.constrained_solve_s: deque[float] = deque(maxlen=_END_SOLVES)
         self._published: PiecewisePolynomial | None = None
         self.phase_prev = self.fsm.phase
 
@@ -577,9 +586,18 @@ class AgentCore:
             if h.last_separation == "constrained":
                 self.separation_counts["constrained"] += 1
                 self.separation_counts["way_out"] += int(h.last_way_out)
-        self.solve_s.append(h.last_solve_s)
+        self._record_solve(h.last_solve_s)
         self.solve_cpu_s.append(h.last_solve_cpu_s)
         return plan
+
+    def _record_solve(self, wall_s: float) -> None:
+        """One more solve time into the window (the oldest leaves it, and its sorted copy, when full)."""
+        ranked = self._solve_sorted
+        if len(self.solve_s) == self.solve_s.maxlen:
+            del ranked[bisect_left(ranked, self.solve_s[0])]
+        self.solve_s.append(wall_s)
+        insort(ranked, wall_s)
+        self.solves += 1
 
     def _park(self, t_ns: int, out: TickOutput) -> None:
         """A silent follower replans its transfer to its park point around the others' plans (the
@@ -601,11 +619,9 @@ class AgentCore:
             st["weights"] = dict(self.neighbours.weights)
             st["ages"] = {j: min(a, 1e6) for j, a in self.neighbours.ages(t_ns).items()}
         if self.solve_s:
-            ranked = self._solve_sorted  # solve_s in ascending order, brought up to date (solve_s only grows)
-            for x in self.solve_s[len(ranked):]:
-                insort(ranked, x)
+            ranked = self._solve_sorted
             p50, p99 = _percentile_us(ranked, 50), _percentile_us(ranked, 99)
-            st["figures"] = {"solve_us_p50": p50, "solve_us_p99": p99, "solves": float(len(self.solve_s))}
+            st["figures"] = {"solve_us_p50": p50, "solve_us_p99": p99, "solves": float(self.solves)}
         if self.separation is not None and not self.is_leader:
             st["figures"].update({f"separation_{k}": float(v) for k, v in self.separation_counts.items()})
         return st
@@ -616,8 +632,8 @@ class AgentCore:
     def end_figures(self) -> dict[str, Any]:
         """What the shell adds to its ``agent_end`` event: the separation counts and the solve times of
         the replans whose separation rows were active (µs)."""
-        return {"separation": dict(self.separation_counts), "solve_cpu_us": [x * 1e6 for x in self.solve_cpu_s[-2000:]],
-                "constrained_solve_us": [x * 1e6 for x in self.constrained_solve_s[-2000:]]}
+        return {"separation": dict(self.separation_counts), "solve_cpu_us": [x * 1e6 for x in self.solve_cpu_s],
+                "constrained_solve_us": [x * 1e6 for x in self.constrained_solve_s]}
 
     @property
     def finished(self) -> bool:

@@ -19,7 +19,9 @@ from formflight.agent.predictor import ActuationHistory, InnerLoopModel, Predict
 from formflight.agent.se3 import FlatReference, PositionGains, SE3PositionController
 from formflight.wire.geometry import quat_to_rot, yaw_of
 from formflight.wire.poly import MAX_DERIVATIVE, PiecewisePolynomial, derivative_coeffs
+from formflight.wire.scenario import load_scenario
 from formflight.wire.vehicle import VehicleParams
+from tests.conftest import SCENARIOS
 
 S = 1_000_000_000
 
@@ -176,6 +178,23 @@ def test_status_percentiles_are_numpys():
         x = rng.lognormal(-7.0, 1.0, n).tolist()
         want = np.percentile(np.asarray(x) * 1e6, (50, 99)).tolist()
         assert [_percentile_us(sorted(x), 50), _percentile_us(sorted(x), 99)] == want
+
+
+def test_solve_times_are_a_window_and_its_percentiles_numpys():
+    """An hour's flight keeps the last _SOLVE_WINDOW solve times (sorted beside them), not every one: the status
+    percentiles are numpy's over that window, the count is of every solve."""
+    from formflight.agent.core import _SOLVE_WINDOW, AgentCore
+
+    core = AgentCore(load_scenario(SCENARIOS / "formation.toml"), 2)
+    rng = np.random.default_rng(6)
+    x = rng.lognormal(-7.0, 1.0, _SOLVE_WINDOW + 777).tolist()
+    for v in x:
+        core._record_solve(v)
+    window = x[-_SOLVE_WINDOW:]
+    assert list(core.solve_s) == window and core._solve_sorted == sorted(window)
+    fig = core._status(0)["figures"]
+    assert [fig["solve_us_p50"], fig["solve_us_p99"]] == np.percentile(np.asarray(window) * 1e6, (50, 99)).tolist()
+    assert fig["solves"] == len(x)
 
 
 class _NoFastPath(NeighbourTable):
