@@ -149,7 +149,7 @@ class AgentCore:
         self.is_leader = self.role != "follower"
         self.has_vehicle = self.robot.has_vehicle
         self.params = s.model_params(robot_id)
-        self.tick_ns = int(round(_NS / s.control.rate_hz))
+        self.tick_ns = s.tick_ns
         self.status_ns = 100_000_000  # status at 10 Hz
         # Periodic work is due at the first tick at or after its time (a realtime agent that fell
         # behind skips ticks, and must not skip the work with them).
@@ -157,7 +157,6 @@ class AgentCore:
         # Plans go on the radio only in the slots of this grid (a follower's replans are its ticks), so a
         # neighbour in lockstep waits for this robot only once a slot (docs/wire.md, done/<i>).
         self.slot_ns = s.plan_slot_ns
-        self._slot = False
         c = s.control
         beta = c.rate_feedback if c.predict else 0.0  # needs the predicted acceleration
         gains = PositionGains.from_bandwidth(self.params.mass_kg, omega_n=c.omega_n_rad_s, zeta=c.zeta,
@@ -331,7 +330,7 @@ class AgentCore:
     # -------------------------------------------------------------------------------- one tick
     def tick(self, t_ns: int, est: StateEstimate | None) -> TickOutput:
         out = TickOutput(mode="off")
-        self._slot = out.slot = self._is_due("slot", t_ns, self.slot_ns)
+        out.slot = self._is_due("slot", t_ns, self.slot_ns)
         if est is None:  # virtual leader: no vehicle; it only plans and broadcasts
             p, yaw = self.start_point[:3], float(self.start_point[3])
         else:
@@ -504,7 +503,7 @@ class AgentCore:
         tracking = self.fsm.phase in (FlightPhase.GOTO_START, FlightPhase.TRACK) or (
             self.resume_pending and self.fsm.phase is FlightPhase.HOVER)
         if (not tracking or not self.track_start_ns <= t_ns < self.track_end_ns
-                or not self._slot):
+                or not out.slot):
             return
         if self.neighbours.isolated:
             return
@@ -525,7 +524,7 @@ class AgentCore:
         follow its replans), and back on the course once that QP is free and it has converged onto it."""
         assert self.horizon is not None and self.separation is not None and self._course is not None
         if (self.fsm.phase is not FlightPhase.TRACK or not self.track_start_ns <= t_ns < self.track_end_ns
-                or not self._slot or self.failed):
+                or not out.slot or self.failed):
             return
         columns = [o for o in self._obstacles(t_ns) if o.floor_m is not None]
         if not columns and not self._avoiding:
@@ -603,7 +602,7 @@ class AgentCore:
         """A silent follower replans its transfer to its park point around the others' plans (the
         transfer is its x_d, the others are obstacles as for any replan; it still hears them)."""
         if (self._park_plan is None or self.separation is None or self.fsm.phase is not FlightPhase.HOVER
-                or not self._slot):
+                or not out.slot):
             return
         ref = self.fsm.reference
         assert ref is not None

@@ -152,7 +152,6 @@ class _Agent:
         # neighbour's done marker for the last slot before t (listening directly).
         members = (["netem"] if self.hears else []) if self.via_netem else [agent_name(j) for j in self.hears]
         self.inputs = TickBarrier(members, self.liveliness)
-        self.slot_ns = s.plan_slot_ns
         self.now_ns = 0
         self.session_id = session_id(s, self.id)
         self.tolerance_ns = int(s.guard.stamp_tolerance_ms * 1e6)
@@ -229,7 +228,7 @@ class _Agent:
     def _inputs_due(self, t_ns: int) -> int:
         """The tick whose answers complete tick t_ns's inputs: netem's of t_ns, or the neighbours' of the
         last slot before t_ns."""
-        return t_ns if self.via_netem else slot_before(t_ns, self.slot_ns)
+        return t_ns if self.via_netem else slot_before(t_ns, self.core.slot_ns)
 
     def _inputs_complete(self, t_ns: int) -> bool:
         if not self.lockstep or self.core.is_leader:
@@ -254,7 +253,10 @@ class _Agent:
         one: the newest stamped before this tick in lockstep (the world published it before this robot's own
         state of t_ns, on the same link: the same one in every run), the newest in realtime. Decoded and
         checked like any message, newest first, only until one will do."""
-        for j in self.core.silent_neighbours(t_ns, ahead_s=_SEE_AHEAD_S):
+        quiet = self.core.silent_neighbours(t_ns, ahead_s=_SEE_AHEAD_S)
+        if not quiet:  # (the silent ones are among them)
+            return
+        for j in quiet:
             if j in self._seeable and j not in self._seen_raw:
                 ring: deque[Received] = deque(maxlen=_SEEN_RING)
                 self._seen_raw[j] = ring

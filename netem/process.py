@@ -196,7 +196,7 @@ class _Netem:
         self.ids = list(s.robot_ids)
         self.model = LinkModel(s.netem_config, self.ids, seed=s.fleet.seed)
         self.lockstep = s.fleet.clock == "lockstep"
-        self.tick_ns = int(round(1e9 / s.control.rate_hz))
+        self.tick_ns = s.tick_ns
         self.stats_ns = int(round(cfg.stats_period_s * _NS_PER_S))
         self.events = EventSink(session, self.keys, "netem", log)
         self.rejects = Rejects(self.events, log)

@@ -49,7 +49,7 @@ def fly_in_process(s: Scenario) -> InProcessRun:
     ids = [r.id for r in s.vehicle_robots]
     links = VehicleLinks.from_scenario(s, ids)
     agents = {r.id: AgentCore(s, r.id) for r in s.robot}
-    tick_ns = int(round(1e9 / s.control.rate_hz))
+    tick_ns = s.tick_ns
     truth: dict[int, list] = {i: [] for i in ids}
     plans: dict[int, list] = {i: [] for i in agents}
     cost: dict[int, list[int]] = {i: [] for i in agents}

@@ -327,7 +327,7 @@ def launch(cfg: LaunchConfig) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     # The launcher reads the clock a ring at a time, so steps of several ticks are expected (cut_gap 0),
     # but never faster than max_rtf nor past the run's end.
-    clock = fleet_clock(scen, int(round(1e9 / scen.control.rate_hz)), cut_gap_ns=0)
+    clock = fleet_clock(scen, scen.tick_ns, cut_gap_ns=0)
     clock_lock = threading.Lock()
     t_launch = time.monotonic()
     t_first_tick: float | None = None

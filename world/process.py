@@ -74,7 +74,7 @@ class _World:
         self.robot_of = {n: i for i, n in self.agent_names.items()}
         self.core = build_core(s)
         self.links = VehicleLinks.from_scenario(s, self.ids)
-        self.tick_ns = int(round(1e9 / s.control.rate_hz))
+        self.tick_ns = s.tick_ns
         self.steps_per_tick = int(round(1000 / s.control.rate_hz))
         self.events = EventSink(session, self.keys, "world", log)
         self.rejects = Rejects(self.events, log)
