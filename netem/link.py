@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from bisect import bisect_right
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -65,7 +66,7 @@ _NS_PER_S = 1_000_000_000
 _NS_PER_MS = 1_000_000
 _NS_FOREVER = 2**63 - 1
 _STD_NORMAL = NormalDist()
-_HIST_EDGES_NS = np.array([e * _NS_PER_MS for e in DELAY_HIST_EDGES_MS[1:-1]], dtype=float)
+_HIST_EDGES_NS = [float(e * _NS_PER_MS) for e in DELAY_HIST_EDGES_MS[1:-1]]  # (bisect: a scalar a delivery)
 
 
 def _is_real(x: Any) -> bool:
@@ -281,9 +282,10 @@ class LinkModel:
         self._dests = dests
         self._radios = radios
         self._sched = _Schedule(config.outages, config.partitions)
-        for i, js in dests.items():
-            for j in js:
-                self._acc_for(i, j)
+        # Each sender's links as (dst, its stream, its counters, its parameters), looked up once here rather
+        # than per message (the world's vehicle links submit 2N a tick).
+        self._out = {i: tuple((j, self._rng(i, j), self._acc_for(i, j), config.params(i, j)) for j in js)
+                     for i, js in dests.items()}
 
     def set_params(self, default: LinkParams | None = None, links: Mapping[tuple[int, int], LinkParams] | None = None,
                    outages: Iterable[Outage] | None = None, partitions: Iterable[Partition] | None = None,
@@ -329,43 +331,40 @@ class LinkModel:
         if t < self._last_submit.get(src, t):
             raise ValueError(f"submit time went backwards for robot {src}: {t} < {self._last_submit[src]}")
         self._last_submit[src] = t
-        dests = self._dests[src]
-        if not dests:
+        out = self._out[src]
+        if not out:
             return
         seq = self._seq
         self._seq += 1
         # Two draws per (message, destination) whatever happens, so each link's stream is fixed.
-        draws = {j: self._rng(src, j).random(2) for j in dests}
-        accs = {j: self._acc_for(src, j) for j in dests}
-        for a in accs.values():
+        draws = [g.random(2).tolist() for _, g, _, _ in out]
+        for _, _, a, _ in out:
             a.c["sent"] += 1
         sched = self._sched
-        if sched.tx_out(src, t):
-            for a in accs.values():
+        if sched.tx and sched.tx_out(src, t):
+            for _, _, a, _ in out:
                 a.c["dropped_outage"] += 1
             return
         t_leave = self._through_radio(src, t, len(payload))
         if t_leave is None:
-            for a in accs.values():
+            for _, _, a, _ in out:
                 a.c["dropped_queue"] += 1
             return
-        for j in dests:
-            a = accs[j]
-            if sched.split(src, j, t):
+        parts, rx = bool(sched.parts), bool(sched.rx)
+        for (j, _, a, p), (u_loss, u_jit) in zip(out, draws, strict=True):
+            if parts and sched.split(src, j, t):
                 a.c["dropped_partition"] += 1
                 continue
-            p = self._config.params(src, j)
-            u_loss, u_jit = draws[j]
             if u_loss >= p.success_prob:  # P(u < ρ) = ρ, and ρ = 1 never drops
                 a.c["dropped_loss"] += 1
                 continue
-            t_del = t_leave + int(round((p.delay_ms + _jitter_ms(p, float(u_jit))) * _NS_PER_MS))
+            t_del = t_leave + int(round((p.delay_ms + _jitter_ms(p, u_jit)) * _NS_PER_MS))
             if p.keep_order:
                 t_del = max(t_del, self._last_deliver.get((src, j), t_del))
             a.c["in_flight"] += 1
-            if sched.rx_out(j, t_del):
+            if rx and sched.rx_out(j, t_del):
                 heapq.heappush(self._drops, (t_del, src, j, "dropped_outage"))
-            elif sched.split(src, j, t_del):
+            elif parts and sched.split(src, j, t_del):
                 heapq.heappush(self._drops, (t_del, src, j, "dropped_partition"))
             else:
                 self._last_deliver[(src, j)] = t_del
@@ -406,7 +405,7 @@ class LinkModel:
             delay = d.t_deliver_ns - d.t_sent_ns
             c["delay_sum_ns"] += delay
             c["delay_sumsq_ns2"] += delay * delay
-            a.hist[int(np.searchsorted(_HIST_EDGES_NS, delay, side="right"))] += 1
+            a.hist[bisect_right(_HIST_EDGES_NS, delay)] += 1
             out.append(d)
         return out
 

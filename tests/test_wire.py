@@ -42,6 +42,30 @@ def test_state_and_truth_round_trip(i, t, p, v, q, w, f):
     np.testing.assert_allclose(tr2.f, f)
 
 
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 9), seed=st.integers(0, 2**32 - 1), t=times, extras=st.booleans(), battery=st.booleans())
+def test_the_worlds_rows_are_the_messages_bytes(n, seed, t, extras, battery):
+    """The world encodes its states and truths from the sample's rows (State/Truth.encode_rows): the same
+    payload, byte for byte, as each message's to_bytes."""
+    rng = np.random.default_rng(seed)
+    ids = sorted(rng.choice(np.arange(1, 65), n, replace=False).tolist())
+    p, v, w = rng.normal(size=(3, n, 3)) * 3.0
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    f, rotor = rng.random((n, 4)) * 4.0, rng.random((n, 4)) * 2000.0
+    air, down, bat = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), 10.0 + rng.random(n) * 2.0
+    measured = [int(x) if x % 3 else None for x in rng.integers(0, t + 1, n)]
+    rows = State.encode_rows(ids, t, p, v, q, w, measured)
+    assert rows == [State(i, t, p[k], v[k], q[k], w[k], measured_ns=measured[k]).to_bytes() for k, i in enumerate(ids)]
+    assert State.encode_rows(ids, t, p, v, q, w) == [State(i, t, p[k], v[k], q[k], w[k]).to_bytes()
+                                                     for k, i in enumerate(ids)]
+    opt = dict(air_mps=air, downwash_mps=down, rotor_radps=rotor) if extras else None
+    b = bat if extras and battery else None
+    want = [Truth(i, t, p[k], v[k], q[k], w[k], f[k], **({} if opt is None else {k2: a[k] for k2, a in opt.items()}),
+                  battery_v=None if b is None else float(b[k])).to_bytes() for k, i in enumerate(ids)]
+    assert Truth.encode_rows(ids, t, p, v, q, w, f, opt, b) == want
+
+
 @settings(max_examples=40, deadline=None)
 @given(i=ids, seq=st.integers(0, 10**9), t=times, thrust=st.floats(0, 20), q=quat, w=vec3,
        f=st.lists(st.floats(0, 5), min_size=4, max_size=4))

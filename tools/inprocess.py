@@ -58,9 +58,10 @@ def fly_in_process(s: Scenario) -> InProcessRun:
     for tick in range(int(s.duration_ns // tick_ns) + 1):
         t_ns = tick * tick_ns
         p, v, q, w = world.mocap_sample()
-        states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(ids)]
         if links.state is not None:
-            states = links.deliver_states(t_ns, states)
+            states = [State.from_bytes(b) for b in links.deliver_states(t_ns, ids, p, v, q, w)]
+        else:
+            states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(ids)]
         tr = world.truth()
         ts.append(t_ns)
         for k, i in enumerate(ids):

@@ -182,6 +182,15 @@ def _vec(a: np.ndarray) -> list[float]:
     return np.asarray(a, dtype=float).reshape(-1).tolist()
 
 
+def _state_fields(i: int, t_ns: int, p: list[float], v: list[float], q: list[float], w: list[float],
+                  measured_ns: int | None) -> dict[str, Any]:
+    """A state's map in the contract's field order (one definition for the message and the world's rows)."""
+    d: dict[str, Any] = {"id": i, "t_ns": t_ns, "p": p, "v": v, "q": q, "w": w}
+    if measured_ns is not None:
+        d["measured_ns"] = int(measured_ns)
+    return d
+
+
 def _frozen_array(a, shape: tuple[int, ...] | None = None) -> np.ndarray:
     out = np.array(a, dtype=float)
     if shape is not None and out.shape != shape:
@@ -313,14 +322,28 @@ class State:
             object.__setattr__(self, f, _frozen_array(getattr(self, f), (n,)))
 
     def _fields(self) -> dict[str, Any]:
-        d = {"id": int(self.id), "t_ns": int(self.t_ns), "p": _vec(self.p), "v": _vec(self.v),
-             "q": _vec(self.q), "w": _vec(self.w)}
-        if self.measured_ns is not None:
-            d["measured_ns"] = int(self.measured_ns)
-        return d
+        return _state_fields(int(self.id), int(self.t_ns), _vec(self.p), _vec(self.v), _vec(self.q), _vec(self.w),
+                             self.measured_ns)
 
     def to_bytes(self) -> bytes:
         return _pack(self._fields())
+
+    @staticmethod
+    def encode_rows(ids: list[int], t_ns: int, p: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray,
+                    measured_ns: list[int | None] | None = None) -> list[bytes]:
+        """The payloads of ``State(id=ids[k], t_ns=t_ns, p=p[k], ...).to_bytes()`` for every k, byte for byte,
+        without building the messages: the world publishes N a tick (issue 11: 23 → 3 µs a vehicle with
+        the truths). p, v, w (N, 3), q (N, 4) float arrays; ``measured_ns`` one per row (None: absent)."""
+        P, V, Q, W = p.tolist(), v.tolist(), q.tolist(), w.tolist()
+        t = int(t_ns)
+        m = measured_ns or [None] * len(ids)
+        return [_pack(_state_fields(int(i), t, P[k], V[k], Q[k], W[k], m[k])) for k, i in enumerate(ids)]
+
+    @staticmethod
+    def encode_row(i: int, t_ns: int, p: list[float], v: list[float], q: list[float], w: list[float],
+                   measured_ns: int | None = None) -> bytes:
+        """One row of :meth:`encode_rows`: p, v, q, w as lists of floats."""
+        return _pack(_state_fields(int(i), int(t_ns), p, v, q, w, measured_ns))
 
     @classmethod
     def _read(cls, name: str, data: bytes, expect_id: int | None) -> tuple[_Reader, dict[str, Any]]:
@@ -374,6 +397,28 @@ class Truth(State):
         if self.battery_v is not None:
             d["battery_v"] = float(self.battery_v)
         return _pack(d)
+
+    @staticmethod
+    def encode_rows(ids: list[int], t_ns: int, p: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray,
+                    f: np.ndarray, optional: dict[str, np.ndarray] | None = None,
+                    battery_v: np.ndarray | None = None) -> list[bytes]:
+        """The payloads of ``Truth(...).to_bytes()`` for every row k, byte for byte (as
+        :meth:`State.encode_rows`); ``optional`` maps names of the optional vectors (``air_mps``,
+        ``downwash_mps``, ``rotor_radps``) to (N, n) arrays, in that order; ``battery_v`` (N,) volts."""
+        P, V, Q, W, F = p.tolist(), v.tolist(), q.tolist(), w.tolist(), f.tolist()
+        opt = [(name, optional[name].tolist()) for name, _ in _TRUTH_OPTIONAL if optional and name in optional]
+        bat = None if battery_v is None else np.asarray(battery_v, dtype=float).tolist()
+        t = int(t_ns)
+        out = []
+        for k, i in enumerate(ids):
+            d = _state_fields(int(i), t, P[k], V[k], Q[k], W[k], None)
+            d["f"] = F[k]
+            for name, rows in opt:
+                d[name] = rows[k]
+            if bat is not None:
+                d["battery_v"] = bat[k]
+            out.append(_pack(d))
+        return out
 
     @classmethod
     def from_bytes(cls, data: bytes, expect_id: int | None = None) -> Truth:
@@ -500,6 +545,14 @@ class Plan:
 
     def to_polynomial(self) -> PiecewisePolynomial:
         return PiecewisePolynomial(self.t0_ns, self.durations, self.coeffs)
+
+    @classmethod
+    def size_of(cls, poly: PiecewisePolynomial, role: str = "follower") -> int:
+        """The payload bytes of a plan carrying ``poly``, at most: exact for the polynomial, its integers
+        (id, seq, stamps, session) at their widest — what it costs on the radio (leader.radio_kbps)."""
+        wide = 2**63 - 1
+        return len(cls(id=wide, seq=wide, t_ns=wide, role=role, t0_ns=max(wide, poly.t0_ns), durations=poly.durations_s,
+                       coeffs=poly.coeffs, session=2**64 - 1).to_bytes())
 
     def to_bytes(self) -> bytes:
         d: dict[str, Any] = {"id": int(self.id), "seq": int(self.seq), "t_ns": int(self.t_ns), "role": self.role,

@@ -171,23 +171,22 @@ class _World:
     def publish(self, tick: int, t_ns: int, epoch_ns: int) -> None:
         self.last_published_ns = t_ns
         self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
+        # Encoded from the sample's rows, not through N messages (issue 11: the world's publishing at 64).
         p, v, q, w = self.core.mocap_sample()
-        states = [State(id=i, t_ns=t_ns, p=p[k], v=v[k], q=q[k], w=w[k]) for k, i in enumerate(self.ids)]
         if self.links.state is not None:
-            states = self.links.deliver_states(t_ns, states)
-        for st in states:
-            self.pub_state[st.id].put(st.to_bytes())
+            states = self.links.deliver_states(t_ns, self.ids, p, v, q, w)
+        else:
+            states = State.encode_rows(self.ids, t_ns, p, v, q, w)
+        for i, b in zip(self.ids, states, strict=True):
+            self.pub_state[i].put(b)
         # Truth after the states: the agents compute while the recorder's copy goes out.
         tr = self.core.truth()
         extras = self.core.plant.reports_extras
-        bat = self.core.plant.battery is not None
-        for k, i in enumerate(self.ids):
-            opt = {}
-            if extras:
-                opt = dict(air_mps=tr["air"][k], downwash_mps=tr["downwash"][k], rotor_radps=tr["rotor"][k],
-                           battery_v=float(tr["battery_v"][k]) if bat else None)
-            self.pub_truth[i].put(Truth(id=i, t_ns=t_ns, p=tr["p"][k], v=tr["v"][k], q=tr["q"][k],
-                                        w=tr["w"][k], f=tr["f"][k], **opt).to_bytes())
+        opt = dict(air_mps=tr["air"], downwash_mps=tr["downwash"], rotor_radps=tr["rotor"]) if extras else None
+        bat = tr["battery_v"] if extras and self.core.plant.battery is not None else None
+        for i, b in zip(self.ids, Truth.encode_rows(self.ids, t_ns, tr["p"], tr["v"], tr["q"], tr["w"], tr["f"],
+                                                    opt, bat), strict=True):
+            self.pub_truth[i].put(b)
 
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)

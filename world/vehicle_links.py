@@ -30,13 +30,15 @@ WORLD_NODE = 0  # the vehicle end of a command link (robot ids start at 1)
 MOCAP_NODE = 1000  # robot i's samples leave from node MOCAP_NODE + i: one state link per robot
 # Streams of their own, apart from the robot-to-robot links netem draws with the same seed.
 _CMD_SEED_KEY, _STATE_SEED_KEY = 0x434D44, 0x535441
+_KEEP_NS = 2_000_000_000  # a sample's row is kept this long for its delivery (then decoded from the payload)
 
 
 @dataclass
 class VehicleLinks:
     cmd: LinkModel | None = None
     state: LinkModel | None = None
-    _last: dict[int, State] = field(default_factory=dict)
+    _last: dict[int, tuple[int, tuple]] = field(default_factory=dict)  # robot -> (stamp, row) delivered last
+    _in_flight: dict[tuple[int, int], tuple] = field(default_factory=dict)  # (robot, stamp) -> row sent
 
     @classmethod
     def from_scenario(cls, s: Scenario, vehicle_ids: Sequence[int]) -> VehicleLinks:
@@ -53,21 +55,33 @@ class VehicleLinks:
             out.state = LinkModel(cfg, nodes, seed=_seed(s.fleet.seed, _STATE_SEED_KEY))
         return out
 
-    def deliver_states(self, t_ns: int, fresh: Sequence[State]) -> list[State]:
-        """Send this tick's samples over the state link; return what each agent receives now."""
+    def deliver_states(self, t_ns: int, ids: Sequence[int], p: np.ndarray, v: np.ndarray, q: np.ndarray,
+                       w: np.ndarray) -> list[bytes]:
+        """Send this tick's samples (rows of p, v (N, 3), q (N, 4), w (N, 3) for robots ``ids``) over the state
+        link; return the ``state/<i>`` payload each agent receives now, in the order of ``ids``."""
         assert self.state is not None
-        for st in fresh:
-            self.state.submit(t_ns, MOCAP_NODE + st.id, st.to_bytes(), key_suffix="state")
-        for d in self.state.pop_due(t_ns):
-            st = State.from_bytes(d.payload)
-            if st.id not in self._last or st.t_ns > self._last[st.id].t_ns:  # never step back in time
-                self._last[st.id] = st
+        t = int(t_ns)
+        ids = list(ids)
+        rows = list(zip(p.tolist(), v.tolist(), q.tolist(), w.tolist(), strict=True))
+        for i, b, row in zip(ids, State.encode_rows(ids, t, p, v, q, w), rows, strict=True):
+            self.state.submit(t, MOCAP_NODE + i, b, key_suffix="state")
+            self._in_flight[(i, t)] = row  # what the payload holds, so a delivery needs no decoding
+        for d in self.state.pop_due(t):
+            i = d.src - MOCAP_NODE
+            row = self._in_flight.pop((i, d.t_sent_ns), None)
+            if row is None:  # held longer than _KEEP_NS: read it back
+                st = State.from_bytes(d.payload)
+                row = (st.p.tolist(), st.v.tolist(), st.q.tolist(), st.w.tolist())
+            if i not in self._last or d.t_sent_ns > self._last[i][0]:  # never step back in time
+                self._last[i] = (d.t_sent_ns, row)
+        keep = self._in_flight  # samples the link lost are never delivered: forget them after _KEEP_NS
+        while keep and next(iter(keep))[1] < t - _KEEP_NS:
+            del keep[next(iter(keep))]
         out = []
-        for st in fresh:
-            got = self._last.get(st.id)
+        for i, row in zip(ids, rows, strict=True):
             # Until the first sample gets through, the agent sees the current one (it must answer).
-            src = got if got is not None else st
-            out.append(State(id=st.id, t_ns=t_ns, p=src.p, v=src.v, q=src.q, w=src.w, measured_ns=src.t_ns))
+            measured, got = self._last.get(i, (t, row))
+            out.append(State.encode_row(i, t, *got, measured_ns=measured))
         return out
 
     def stats(self) -> dict[str, Any]:
