@@ -40,6 +40,7 @@ from formflight.agent.separation import SeparationConfig, SeparationInfeasible, 
 from formflight.wire.config import ScenarioError
 from formflight.wire.formation_change import FormationChange, ShapeSchedule
 from formflight.wire.geometry import quat_to_rot, quat_to_rot_rows, wrap_angle, yaw_of
+from formflight.wire.messages import Plan
 from formflight.wire.poly import PiecewisePolynomial
 from formflight.wire.scenario import Scenario
 from formflight.wire.vehicle import ROTOR_MODE_GAINS, FirmwareGains, mixer_matrix
@@ -216,6 +217,7 @@ class AgentCore:
             self.last_plan = self.minsnap.plan(kf, s.leader.duration_s, t0_ns=self.track_start_ns)
             self._record_solve(self.minsnap.last_solve_s)
             self.rebroadcast_ns = int(round(_NS / s.leader.rebroadcast_hz))
+        self.radio_bps = s.leader.radio_kbps * 1e3
         f = s.formation
         self.schedule = s.shape_schedule() if f is not None else None
         self.listens_to: list[int] = []  # the robots whose plans this one takes (all others, for separation)
@@ -393,6 +395,12 @@ class AgentCore:
             # On the radio: the segments a receiver can use before the next broadcast (a leader's course is
             # ~1.3 kB whole; 57.6 kbps is the radio's), at the lowest exact degree.
             out.plan = in_force.window(t_ns, _BROADCAST_SPAN_S).trimmed()
+            if self.is_leader:
+                # The radio's budget: the next re-send no sooner than this one's airtime (a 3 s window of a fast
+                # course is ~0.9 kB: at 10 Hz it would be 74 kbps; at the paper's course's 0.7 kB this never bites).
+                airtime_ns = math.ceil(Plan.size_of(out.plan, "leader") * 8 * _NS / self.radio_bps)
+                if airtime_ns > self.rebroadcast_ns:
+                    self._due["rebroadcast"] = max(self._due["rebroadcast"], t_ns + airtime_ns)
 
     def _measure(self, est: StateEstimate, p: list[float]) -> None:
         """Hand the predictor this tick's sample (``p``: est.p as floats), stamped with when it was taken."""

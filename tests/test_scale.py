@@ -45,9 +45,8 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
     # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
-    # follower's busiest second exceeds the paper's 57.6 kbps radio (54.3 measured at N = 16), nor the leader's
-    # mean over the track (56.2); the leader's busiest second on this fast 5 s course is over it (74.3 kbps:
-    # 0.93 kB plans, a 3 s window of a short course, at 10 Hz; docs/performance.md).
+    # robot's busiest second exceeds the paper's 57.6 kbps radio: followers 54.3 measured at N = 16, the leader
+    # 48.2 (its 0.93 kB windows of this fast 5 s course re-sent at 6.7 Hz: leader.radio_kbps; 74.3 at 10 Hz).
     slot = scen.plan_slot_ns
     slots = scen.duration_ns // slot + 1
     for r in scen.robot:
@@ -55,10 +54,7 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
         assert sent.size and not np.any(sent % slot), (r.id, sorted(set((sent % slot).tolist())))
         assert summ["messages_per_key"][f"formflight/{scen.fleet.name}/done/{r.id}"] == slots, r.id
         radio = summ["robots"][str(r.id)]
-        if r.role == "follower":
-            assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
-        else:
-            assert radio["radio_kbps_track"] <= 57.6 and radio["radio_kbps_peak_1s"] < 80.0, (r.id, radio)
+        assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
     # Every follower holds its place against the robots it hears, in the track window less its first 1.5 s.
     t0 = int((scen.leader.start_s + 1.5) * _NS)
     t1 = int(scen.track_end_s * _NS)
@@ -106,3 +102,50 @@ def test_the_progress_line_names_who_is_not_ready():
     shown = line.split(" (+")[0].split(", ")
     assert int(line.rsplit("+", 1)[1].split()[0]) == len(waiting) - len(shown)  # the count of those left out
     assert _names(["world", "recorder"]) == "world, recorder"
+
+
+def _leader_sends(toml: str, overrides: list[str]) -> tuple[np.ndarray, np.ndarray, object]:
+    """The leader's core flown along its own reference (no plant): when each plan went out and its bytes as
+    the agent sends it (Plan.from_polynomial, a session id)."""
+    import tempfile
+    from pathlib import Path
+
+    from formflight.agent.core import AgentCore, StateEstimate
+    from formflight.wire.messages import Plan
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "s.toml"
+        f.write_text(toml)
+        s = load_scenario(f, overrides)
+    core, tick = AgentCore(s, 1), s.tick_ns
+    r = s.robot[0]
+    est = StateEstimate(0, np.array(r.start[:3], float), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    t_sent, nbytes = [], []
+    for k in range(s.duration_ns // tick + 1):
+        t = k * tick
+        out = core.tick(t, est)
+        if out.plan is not None:
+            t_sent.append(t)
+            nbytes.append(len(Plan.from_polynomial(1, core.plan_seq, t, "leader", out.plan, session=2**63 + 5)
+                              .to_bytes()))
+        dd = core.fsm.reference.derivatives(t + tick, 1)
+        est = StateEstimate(t + tick, dd[0, :3].copy(), dd[1, :3].copy(), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    return np.asarray(t_sent, dtype=np.int64), np.asarray(nbytes), s
+
+
+def test_the_leaders_resends_keep_to_the_radio():
+    """leader.radio_kbps: a re-send waits for the last one's airtime. On the 5 s course of the 16-robot test
+    the leader's 3 s windows are up to 0.93 kB (74.3 kbps in its busiest second at 10 Hz before); on the
+    paper's 8 s course of `formflight bench scale` they are under 0.72 kB and the re-sends stay at 10 Hz."""
+    fast_t, fast_b, s = _leader_sends(scenario_toml(ScenarioSpec("grid", 16, neighbours=3, duration_s=5.0)), _SHORT)
+    sec = fast_t // _NS
+    busiest = max(fast_b[sec == k].sum() for k in np.unique(sec)) * 8e-3
+    # Measured 48.3 kbps; the bound is the radio.
+    assert busiest <= s.leader.radio_kbps, busiest
+    in_track = (fast_t >= s.leader.start_s * _NS) & (fast_t < s.track_end_s * _NS)
+    gaps = np.diff(fast_t[in_track])
+    assert fast_b.max() > 800 and gaps.max() == 150_000_000  # the budget bites: every third slot, not every second
+    t, b, s = _leader_sends(scenario_toml(ScenarioSpec("grid", 16, neighbours=3)), [])
+    track = (t >= s.leader.start_s * _NS) & (t < s.track_end_s * _NS)
+    assert b.max() * 8 * 1e9 / (s.leader.radio_kbps * 1e3) < 100_000_000  # airtime within the 10 Hz period
+    assert set(np.diff(t[track]).tolist()) == {100_000_000}
