@@ -217,7 +217,8 @@ class AgentCore:
             self.last_plan = self.minsnap.plan(kf, s.leader.duration_s, t0_ns=self.track_start_ns)
             self._record_solve(self.minsnap.last_solve_s)
             self.rebroadcast_ns = int(round(_NS / s.leader.rebroadcast_hz))
-        self.radio_bps = s.leader.radio_kbps * 1e3
+        self.radio_bytes_per_s = s.leader.radio_kbps * 1e3 / 8
+        self._radio_sent: deque[tuple[int, int]] = deque()  # the leader's plans of the last second: (t_ns, bytes)
         f = s.formation
         self.schedule = s.shape_schedule() if f is not None else None
         self.listens_to: list[int] = []  # the robots whose plans this one takes (all others, for separation)
@@ -387,20 +388,28 @@ class AgentCore:
         neighbour, the recorder and every figure read the trajectory the vehicle really follows."""
         if not out.slot:  # a change made between slots goes out at the next one (at most a slot later)
             return
+        due_at = self._due["rebroadcast"]
         due = self._is_due("rebroadcast", t_ns, self.rebroadcast_ns)
         # (On the ground before takeoff the FSM rebuilds its hold from the mocap at every tick: it goes out
         # once a slot, as the constant it is.)
         if self.transmitting and in_force is not None and (due or in_force is not self._published):
-            self._published = in_force
             # On the radio: the segments a receiver can use before the next broadcast (a leader's course is
             # ~1.3 kB whole; 57.6 kbps is the radio's), at the lowest exact degree.
-            out.plan = in_force.window(t_ns, _BROADCAST_SPAN_S).trimmed()
+            window = in_force.window(t_ns, _BROADCAST_SPAN_S).trimmed()
             if self.is_leader:
-                # The radio's budget: the next re-send no sooner than this one's airtime (a 3 s window of a fast
-                # course is ~0.9 kB: at 10 Hz it would be 74 kbps; at the paper's course's 0.7 kB this never bites).
-                airtime_ns = math.ceil(Plan.size_of(out.plan, "leader") * 8 * _NS / self.radio_bps)
-                if airtime_ns > self.rebroadcast_ns:
-                    self._due["rebroadcast"] = max(self._due["rebroadcast"], t_ns + airtime_ns)
+                # The radio's budget (leader.radio_kbps): a re-send that would put more than a second's worth
+                # on the radio in the last second waits for a later slot (a 3 s window of a fast course is
+                # ~0.9 kB: at 10 Hz, 74 kbps). A changed plan is what the robot flies: it always goes out.
+                nbytes = Plan.size_of(window, "leader")
+                sent = self._radio_sent
+                while sent and sent[0][0] <= t_ns - _NS:
+                    sent.popleft()
+                if in_force is self._published and sum(n for _, n in sent) + nbytes > self.radio_bytes_per_s:
+                    self._due["rebroadcast"] = due_at  # still due: the next slot tries again
+                    return
+                sent.append((t_ns, nbytes))
+            self._published = in_force
+            out.plan = window
 
     def _measure(self, est: StateEstimate, p: list[float]) -> None:
         """Hand the predictor this tick's sample (``p``: est.p as floats), stamped with when it was taken."""

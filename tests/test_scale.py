@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -46,7 +47,8 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
     # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
     # robot's busiest second exceeds the paper's 57.6 kbps radio: followers 54.3 measured at N = 16, the leader
-    # 48.2 (its 0.93 kB windows of this fast 5 s course re-sent at 6.7 Hz: leader.radio_kbps; 74.3 at 10 Hz).
+    # 50.7 (its 0.93 kB windows of this fast 5 s course re-sent within a second's worth: leader.radio_kbps; 74.3
+    # at 10 Hz without it).
     slot = scen.plan_slot_ns
     slots = scen.duration_ns // slot + 1
     for r in scen.robot:
@@ -68,7 +70,9 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     w = max(worst, key=worst.get)
     figures = {"shape_rms_max_cm": worst[w] * 100, "startup_s": summ["startup_s"],
                "rss_per_agent_mb": summ["rss_per_agent_mb"]["median"], "rtf": summ["real_time_factor"],
-               "world_us_per_vehicle_step": summ["world"]["step_us_per_vehicle"]}
+               "world_us_per_vehicle_step": summ["world"]["step_us_per_vehicle"],
+               "radio_kbps_peak_1s_max": {role: max(summ["robots"][str(r.id)]["radio_kbps_peak_1s"] for r in scen.robot
+                                                    if r.role == role) for role in ("leader", "follower")}}
     print(f"{n} robots: shape error RMS worst {worst[w] * 100:.2f} cm (pair {w}); {figures}", file=sys.stderr)
     assert worst[w] < shape_bound_m, (w, worst[w])
     # The launcher saw every process ready and measured it.
@@ -108,7 +112,6 @@ def _leader_sends(toml: str, overrides: list[str]) -> tuple[np.ndarray, np.ndarr
     """The leader's core flown along its own reference (no plant): when each plan went out and its bytes as
     the agent sends it (Plan.from_polynomial, a session id)."""
     import tempfile
-    from pathlib import Path
 
     from formflight.agent.core import AgentCore, StateEstimate
     from formflight.wire.messages import Plan
@@ -133,19 +136,27 @@ def _leader_sends(toml: str, overrides: list[str]) -> tuple[np.ndarray, np.ndarr
     return np.asarray(t_sent, dtype=np.int64), np.asarray(nbytes), s
 
 
+def _busiest_kbps(t: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """The busiest calendar second (summary.json's radio_kbps_peak_1s) and the busiest sliding second (kbps)."""
+    sec = t // _NS
+    return (max(b[sec == k].sum() for k in np.unique(sec)) * 8e-3,
+            max(b[(t > x - _NS) & (t <= x)].sum() for x in t) * 8e-3)
+
+
 def test_the_leaders_resends_keep_to_the_radio():
-    """leader.radio_kbps: a re-send waits for the last one's airtime. On the 5 s course of the 16-robot test
-    the leader's 3 s windows are up to 0.93 kB (74.3 kbps in its busiest second at 10 Hz before); on the
-    paper's 8 s course of `formflight bench scale` they are under 0.72 kB and the re-sends stay at 10 Hz."""
-    fast_t, fast_b, s = _leader_sends(scenario_toml(ScenarioSpec("grid", 16, neighbours=3, duration_s=5.0)), _SHORT)
-    sec = fast_t // _NS
-    busiest = max(fast_b[sec == k].sum() for k in np.unique(sec)) * 8e-3
-    # Measured 48.3 kbps; the bound is the radio.
-    assert busiest <= s.leader.radio_kbps, busiest
-    in_track = (fast_t >= s.leader.start_s * _NS) & (fast_t < s.track_end_s * _NS)
-    gaps = np.diff(fast_t[in_track])
-    assert fast_b.max() > 800 and gaps.max() == 150_000_000  # the budget bites: every third slot, not every second
-    t, b, s = _leader_sends(scenario_toml(ScenarioSpec("grid", 16, neighbours=3)), [])
-    track = (t >= s.leader.start_s * _NS) & (t < s.track_end_s * _NS)
-    assert b.max() * 8 * 1e9 / (s.leader.radio_kbps * 1e3) < 100_000_000  # airtime within the 10 Hz period
-    assert set(np.diff(t[track]).tolist()) == {100_000_000}
+    """leader.radio_kbps: a re-send that would put more than a second's worth of the radio on it in the last
+    second waits for a later slot. On the 5 s course of the 16-robot test the leader's 3 s windows are up to
+    0.93 kB: 74.3 kbps in its busiest second without the budget; the paper's 10 s and 9 s courses (the
+    network and speed studies) and the default 16 s one are not touched by it."""
+    fast = scenario_toml(ScenarioSpec("grid", 16, neighbours=3, duration_s=5.0))
+    t, b, s = _leader_sends(fast, _SHORT)
+    calendar, sliding = _busiest_kbps(t, b)
+    # Measured 50.7 (calendar) and 55.2 (sliding) kbps; the bound is the radio.
+    assert b.max() > 900 and calendar <= s.leader.radio_kbps and sliding <= s.leader.radio_kbps, (calendar, sliding)
+    t0, b0, _ = _leader_sends(fast, [*_SHORT, "leader.radio_kbps=1e9"])
+    assert _busiest_kbps(t0, b0)[0] > 70.0  # what the budget holds back (74.3 measured)
+    base = (Path(__file__).parent.parent / "deploy" / "scenarios" / "formation.toml").read_text()
+    for course in (["leader.duration_s=10.0"], ["leader.duration_s=9.0"], []):
+        t, b, _ = _leader_sends(base, course)
+        t0, b0, _ = _leader_sends(base, [*course, "leader.radio_kbps=1e9"])
+        assert np.array_equal(t, t0) and np.array_equal(b, b0), course
