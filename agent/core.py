@@ -217,7 +217,8 @@ class AgentCore:
             self.last_plan = self.minsnap.plan(kf, s.leader.duration_s, t0_ns=self.track_start_ns)
             self._record_solve(self.minsnap.last_solve_s)
             self.rebroadcast_ns = int(round(_NS / s.leader.rebroadcast_hz))
-        self.radio_bytes_per_s = s.leader.radio_kbps * 1e3 / 8
+        kbps = s.leader.radio_kbps
+        self.radio_bytes_per_s = None if kbps is None else kbps * 1e3 / 8
         self._radio_sent: deque[tuple[int, int]] = deque()  # the leader's plans of the last second: (t_ns, bytes)
         f = s.formation
         self.schedule = s.shape_schedule() if f is not None else None
@@ -396,7 +397,7 @@ class AgentCore:
             # On the radio: the segments a receiver can use before the next broadcast (a leader's course is
             # ~1.3 kB whole; 57.6 kbps is the radio's), at the lowest exact degree.
             window = in_force.window(t_ns, _BROADCAST_SPAN_S).trimmed()
-            if self.is_leader:
+            if self.is_leader and self.radio_bytes_per_s is not None:
                 # The radio's budget (leader.radio_kbps): a re-send that would put more than a second's worth
                 # on the radio in the last second waits for a later slot (a 3 s window of a fast course is
                 # ~0.9 kB: at 10 Hz, 74 kbps). A changed plan is what the robot flies: it always goes out.

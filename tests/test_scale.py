@@ -46,9 +46,10 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
     # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
-    # robot's busiest second exceeds the paper's 57.6 kbps radio: followers 54.3 measured at N = 16, the leader
-    # 50.7 (its 0.93 kB windows of this fast 5 s course re-sent within a second's worth: leader.radio_kbps; 74.3
-    # at 10 Hz without it).
+    # follower's busiest second exceeds the paper's 57.6 kbps radio (54.3 measured at N = 16), nor the leader's
+    # mean over the track (56.2); the leader's busiest second on this fast 5 s course is over it (74.3 kbps:
+    # 0.93 kB windows of a short course at 10 Hz; leader.radio_kbps = 57.6 keeps it within, at a cost under loss:
+    # docs/decisions.md).
     slot = scen.plan_slot_ns
     slots = scen.duration_ns // slot + 1
     for r in scen.robot:
@@ -56,7 +57,10 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
         assert sent.size and not np.any(sent % slot), (r.id, sorted(set((sent % slot).tolist())))
         assert summ["messages_per_key"][f"formflight/{scen.fleet.name}/done/{r.id}"] == slots, r.id
         radio = summ["robots"][str(r.id)]
-        assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
+        if r.role == "follower":
+            assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
+        else:
+            assert radio["radio_kbps_track"] <= 57.6 and radio["radio_kbps_peak_1s"] < 80.0, (r.id, radio)
     # Every follower holds its place against the robots it hears, in the track window less its first 1.5 s.
     t0 = int((scen.leader.start_s + 1.5) * _NS)
     t1 = int(scen.track_end_s * _NS)
@@ -144,19 +148,19 @@ def _busiest_kbps(t: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 def test_the_leaders_resends_keep_to_the_radio():
-    """leader.radio_kbps: a re-send that would put more than a second's worth of the radio on it in the last
-    second waits for a later slot. On the 5 s course of the 16-robot test the leader's 3 s windows are up to
-    0.93 kB: 74.3 kbps in its busiest second without the budget; the paper's 10 s and 9 s courses (the
+    """leader.radio_kbps (off by default): a re-send that would put more than a second's worth of the radio on it
+    in the last second waits for a later slot. On the 5 s course of the 16-robot test the leader's 3 s windows
+    are up to 0.93 kB: 74.3 kbps in its busiest second without the budget; the paper's 10 s and 9 s courses (the
     network and speed studies) and the default 16 s one are not touched by it."""
     fast = scenario_toml(ScenarioSpec("grid", 16, neighbours=3, duration_s=5.0))
-    t, b, s = _leader_sends(fast, _SHORT)
+    t, b, s = _leader_sends(fast, [*_SHORT, "leader.radio_kbps=57.6"])
     calendar, sliding = _busiest_kbps(t, b)
     # Measured 50.7 (calendar) and 55.2 (sliding) kbps; the bound is the radio.
-    assert b.max() > 900 and calendar <= s.leader.radio_kbps and sliding <= s.leader.radio_kbps, (calendar, sliding)
-    t0, b0, _ = _leader_sends(fast, [*_SHORT, "leader.radio_kbps=1e9"])
-    assert _busiest_kbps(t0, b0)[0] > 70.0  # what the budget holds back (74.3 measured)
+    assert b.max() > 900 and calendar <= 57.6 and sliding <= 57.6, (calendar, sliding)
+    t0, b0, s0 = _leader_sends(fast, _SHORT)
+    assert s0.leader.radio_kbps is None and _busiest_kbps(t0, b0)[0] > 70.0  # what the budget holds back (74.3)
     base = (Path(__file__).parent.parent / "deploy" / "scenarios" / "formation.toml").read_text()
     for course in (["leader.duration_s=10.0"], ["leader.duration_s=9.0"], []):
-        t, b, _ = _leader_sends(base, course)
-        t0, b0, _ = _leader_sends(base, [*course, "leader.radio_kbps=1e9"])
+        t, b, _ = _leader_sends(base, [*course, "leader.radio_kbps=57.6"])
+        t0, b0, _ = _leader_sends(base, course)
         assert np.array_equal(t, t0) and np.array_equal(b, b0), course

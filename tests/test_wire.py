@@ -328,6 +328,7 @@ _GOOD = {
               "q_d": [1.0, 0.0, 0.0, 0.0], "w_d": [0.0, 0.0, 0.0], "f": [1.0, 1.0, 1.0, 1.0]},
     Plan: {"id": 3, "seq": 4, "t_ns": 10, "role": "follower", "t0_ns": 10, "durations": [1.5],
            "coeffs": [[[0.5] * 12] * 4], "session": 9},
+    Clock: {"t_ns": 10, "tick": 1, "epoch_ns": 1_700_000_000_000_000_000},
 }
 _ODD = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1),
                  st.floats(allow_nan=True, allow_infinity=True),
@@ -356,8 +357,9 @@ def _changed(good: dict, changes: dict) -> bytes:
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(cls=st.sampled_from([State, Command, Plan]), changes=st.dictionaries(
-    st.sampled_from(["id", "t_ns", "seq", "mode", "session", "thrust", "q_d", "w_d", "f", "p", "v", "q", "w",
+@given(cls=st.sampled_from([State, Command, Plan, Clock]), changes=st.dictionaries(
+    st.sampled_from(["id", "t_ns", "tick", "epoch_ns", "seq", "mode", "session", "thrust", "q_d", "w_d", "f", "p",
+                     "v", "q", "w",
                      "measured_ns", "role", "t0_ns", "durations", "coeffs", "extra"]),
     st.one_of(_ODD, st.just("DELETE")), max_size=3), expect=st.sampled_from([None, 3, 4]))
 def test_fast_decoding_gives_the_readers_verdict_and_message(cls, changes, expect):

@@ -244,8 +244,14 @@ class _PlanWire(msgspec.Struct):
     session: int | msgspec.UnsetType = _UNSET
 
 
+class _ClockWire(msgspec.Struct):
+    t_ns: int
+    tick: int
+    epoch_ns: int | msgspec.UnsetType = _UNSET
+
+
 _FAST_DECODERS = {name: msgspec.msgpack.Decoder(t) for name, t in
-                  (("state", _StateWire), ("cmd", _CommandWire), ("plan", _PlanWire))}
+                  (("state", _StateWire), ("cmd", _CommandWire), ("plan", _PlanWire), ("clock", _ClockWire))}
 
 
 def _fast(kind: str, data: bytes) -> Any:
@@ -294,6 +300,10 @@ class Clock:
 
     @classmethod
     def from_bytes(cls, data: bytes, expect_id: int | None = None) -> Clock:
+        # The clock, the acks and the done markers: 1.3 of a follower's 3 messages a tick.
+        m = _fast("clock", data)
+        if m is not None and m.t_ns >= 0 and m.tick >= 0 and (m.epoch_ns is _UNSET or m.epoch_ns >= 0):
+            return cls(t_ns=m.t_ns, tick=m.tick, epoch_ns=0 if m.epoch_ns is _UNSET else m.epoch_ns)
         r = _Reader("Clock", _unpack("Clock", data))
         epoch = r.int("epoch_ns", 0) if "epoch_ns" in r.d else 0
         return cls(t_ns=r.int("t_ns", 0), tick=r.int("tick", 0), epoch_ns=epoch)

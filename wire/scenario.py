@@ -142,7 +142,7 @@ class LeaderConfig:
     max_speed_mps: float | None = None
     max_accel_mps2: float | None = None
     rebroadcast_hz: float = 10.0
-    radio_kbps: float = 57.6  # the radio's rate (the paper's XBee): a re-send waits for the last one's airtime
+    radio_kbps: float | None = None  # the radio's rate (57.6: the paper's XBee) the re-sends keep to; None: off
 
     def _check(self, p: str) -> None:
         if len(self.keyframes) < 2:
@@ -157,7 +157,8 @@ class LeaderConfig:
             if getattr(self, k) is not None:
                 positive(f"{p}.{k}", getattr(self, k))
         positive(f"{p}.rebroadcast_hz", self.rebroadcast_hz)
-        positive(f"{p}.radio_kbps", self.radio_kbps)
+        if self.radio_kbps is not None:
+            positive(f"{p}.radio_kbps", self.radio_kbps)
         if (self.max_speed_mps is not None or self.max_accel_mps2 is not None) and len(self.keyframes) > 65:
             raise ScenarioError(f"{p}.max_speed_mps / max_accel_mps2: bounds need at most 65 keyframes (dense "
                                 f"KKT), got {len(self.keyframes)}")
