@@ -80,6 +80,7 @@ _SEEN_RING = 4  # mocap states kept per robot kept clear of (a few ticks: the on
 # column starts from is the same in every run.
 _SEE_AHEAD_S = 0.15
 _STATE_MAX_B = max_payload("state")
+_SPLIT = ("wait", "inputs", "plans", "core", "publish")  # the main thread's CPU in flight (agent_end)
 
 
 def _keep_raw(ring: deque, sample) -> None:
@@ -164,6 +165,9 @@ class _Agent:
         self.cmd_seq = 0
         self.ticks_run = 0
         self.cpu0: tuple[float, float, int] | None = None
+        # The main thread's CPU in flight by what it did (thread_time_ns, ~0.3 µs a reading, 6 a tick): the
+        # inputs (waking, decoding, handling), the plan guard, the core's tick and publishing (issue 11).
+        self.split_ns = dict.fromkeys(_SPLIT, 0)
         self.epoch_ns = 0
         self.clock_ns = 0  # the latest fleet time the world announced
         self.offsets_ms: list[float] = []
@@ -271,10 +275,16 @@ class _Agent:
 
     def _run_tick(self, t_ns: int, est: StateEstimate | None) -> None:
         self.now_ns = t_ns
+        split, ct = self.split_ns, time.thread_time_ns
+        c0 = ct()
         self._feed_plans(t_ns)
         if self._seeable:
             self._see(t_ns)
+        c1 = ct()
         out = self.core.tick(t_ns, est)
+        c2 = ct()
+        split["plans"] += c1 - c0
+        split["core"] += c2 - c1
         if out.plan is not None:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,
                                                    "leader" if self.core.is_leader else "follower",
@@ -295,6 +305,7 @@ class _Agent:
                                      q_d=out.q_d, w_d=out.w_d, f=out.f, session=self.session_id).to_bytes())
         else:
             self.pub_ack.put(Clock(t_ns=t_ns, tick=t_ns // self.core.tick_ns).to_bytes())
+        split["publish"] += ct() - c2
 
     def run(self) -> int:
         s = self.s
@@ -303,13 +314,19 @@ class _Agent:
                       "via netem" if self.via_netem else "listening to plans directly")
         end_ns = s.duration_ns
         waiting_since: float | None = None
+        split, ct = self.split_ns, time.thread_time_ns
         while not self.stop.is_set():
+            c0 = ct()
             rec = self.inbox.get(timeout_s=0.2)
+            c1 = ct()
             self.rejects.absorb(self.now_ns, self.inbox)
             if rec is not None:
                 self._handle(rec)
                 for r in self.inbox.drain():
                     self._handle(r)
+            if self.ticks_run:
+                split["wait"] += c1 - c0
+                split["inputs"] += ct() - c1
             ready = self.states.ready(self.clock.t_ns)
             if not ready:
                 continue
@@ -327,6 +344,7 @@ class _Agent:
             est = self.states.take(t_ns)
             if not self.ticks_run:  # the flight's CPU is counted from the first tick (start-up apart)
                 self.cpu0 = (time.process_time(), time.thread_time(), t_ns)
+                split.update(dict.fromkeys(_SPLIT, 0))
             self._run_tick(t_ns, est)
             self.ticks_run += 1
             if t_ns >= end_ns:
@@ -350,8 +368,11 @@ class _Agent:
         if self.cpu0 is None:
             return {}
         cpu, main, t0 = self.cpu0
-        return {"cpu_flight_s": time.process_time() - cpu, "cpu_main_s": time.thread_time() - main,
-                "flight_fleet_s": (self.now_ns - t0) * 1e-9}
+        main_s = time.thread_time() - main
+        split = {k: v * 1e-9 for k, v in self.split_ns.items()}
+        split["rest"] = main_s - sum(split.values())
+        return {"cpu_flight_s": time.process_time() - cpu, "cpu_main_s": main_s,
+                "flight_fleet_s": (self.now_ns - t0) * 1e-9, "cpu_main_split_s": split}
 
 
 def main(cfg: AgentProcessConfig) -> int:

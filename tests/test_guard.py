@@ -127,3 +127,46 @@ def test_rate_limit_and_bounded_counter():
     for k in ["x", "y", "z", "w", "x"]:
         c.add(k)
     assert c == {"x": 2, "y": 1, "(other keys)": 2}
+
+
+def _envelope_by_horner(p: Plan, lim: PlanLimits) -> tuple[float, list[float]]:
+    """The envelope's figures the plain way (Horner's rule on each derivative's coefficients): lowest z and the
+    peak speed, acceleration and jerk over the same sample points."""
+    from formflight.wire.poly import derivative_coeffs, horner
+
+    tau = p.durations[:, None] * np.linspace(0.0, 1.0, lim.samples_per_segment + 1)[None, :]
+    pos = p.coeffs[:, :3, :]
+    z = float(horner(pos[:, 2][:, None], tau).min())
+    peaks = []
+    for r in (1, 2, 3):
+        d = horner(derivative_coeffs(pos, r)[:, None], tau[:, :, None])
+        peaks.append(float(np.sqrt(np.max(np.einsum("msa,msa->ms", d, d)))))
+    return z, peaks
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_the_envelope_is_horners_on_plans_as_flown(seed):
+    """The batched envelope (powers once, one product per derivative) gives Horner's figures, on plans shaped as
+    the fleet's (a follower's degree-11 horizon, 1 segment of 1.5 s; a leader's degree-7 course window; holds):
+    each limit set just under the plan's own figure is the one it fails, with the figure in the message."""
+    rng = np.random.default_rng(seed)
+    m, n1 = [(1, 12), (4, 8), (7, 8), (2, 3), (1, 1)][seed % 5]
+    c = np.zeros((m, 4, n1))
+    c[:, :, 0] = rng.normal(size=(m, 4)) + [0.0, 0.0, 2.5, 0.0]
+    if n1 > 1:
+        c[:, :3, 1:] = rng.normal(size=(m, 3, n1 - 1)) * rng.choice([0.01, 0.3, 3.0]) / np.arange(1, n1) ** 2
+    p = Plan(2, 1, 10**10, "follower", 10**10, rng.uniform(0.2, 2.0, m), c)
+    lim = _guard().limits
+    z, peaks = _envelope_by_horner(p, lim)
+    free = dict(min_z_m=-1e9, max_speed_mps=1e9, max_accel_mps2=1e9, max_jerk_mps3=1e9)
+    assert _guard(**free)._envelope(p).ok
+    assert _guard(**{**free, "min_z_m": z + 1e-9})._envelope(p).reason == "below_ground"
+    assert _guard(**{**free, "min_z_m": z - 1e-9})._envelope(p).ok
+    for name, key, peak in zip(("speed", "accel", "jerk"), ("max_speed_mps", "max_accel_mps2", "max_jerk_mps3"), peaks,
+                               strict=True):
+        if peak == 0.0:  # below this derivative's degree (a hold): nothing to exceed
+            assert n1 <= {"speed": 1, "accel": 2, "jerk": 3}[name] and _guard(**{**free, key: 1e-12})._envelope(p).ok
+            continue
+        v = _guard(**{**free, key: peak * (1 - 1e-9)})._envelope(p)
+        assert v.reason == name and f"peak {name} {peak:.3g} " in v.detail, (v, peak)
+        assert _guard(**{**free, key: peak * (1 + 1e-9)})._envelope(p).ok

@@ -420,6 +420,14 @@ def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, dur
     return res
 
 
+def _mean_split(fol: list[dict[str, Any]]) -> dict[str, float] | None:
+    """The followers' mean main-thread CPU per fleet second by what it did (agent_end's cpu_main_split_s)."""
+    splits = [r["main_thread_split_per_fleet_s"] for r in fol if r.get("main_thread_split_per_fleet_s")]
+    if not splits:
+        return None
+    return {k: float(np.mean([sp.get(k, 0.0) for sp in splits])) for k in splits[0]}
+
+
 def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
     robots = summ.get("robots", {})
     fol = [r for r in robots.values() if r.get("role") == "follower"]
@@ -445,6 +453,7 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
         "cpu_per_follower_per_fleet_s": mean(vals(fol, "cpu_per_fleet_s")),
         "cpu_per_follower_per_fleet_s_max": max(vals(fol, "cpu_per_fleet_s"), default=None),
         "main_thread_cpu_per_follower_per_fleet_s": mean(vals(fol, "main_thread_cpu_per_fleet_s")),
+        "main_thread_split_per_follower_per_fleet_s": _mean_split(fol),
         "cpu_leader_per_fleet_s": mean(vals(lead, "cpu_per_fleet_s")),
         "cpu_per_robot_per_fleet_s": mean(vals(fol + lead, "cpu_per_fleet_s")),
         "world_step_us_per_vehicle": world.get("step_us_per_vehicle"),

@@ -80,6 +80,9 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                     # the robot's cost in flight (issue 11): core-s per fleet s, all its threads / the main one
                     entry["cpu_per_fleet_s"] = d["cpu_flight_s"] / d["flight_fleet_s"]
                     entry["main_thread_cpu_per_fleet_s"] = d["cpu_main_s"] / d["flight_fleet_s"]
+                    if isinstance(d.get("cpu_main_split_s"), dict):  # what the main thread did, per fleet s
+                        entry["main_thread_split_per_fleet_s"] = {
+                            k: float(v) / d["flight_fleet_s"] for k, v in d["cpu_main_split_s"].items()}
                 if ev.get("details", {}).get("plans_received"):
                     entry["plan_age_on_arrival_ms"] = ev["details"].get("plan_age_ms")
                     entry["plans_received"] = ev["details"]["plans_received"]
