@@ -57,6 +57,8 @@ def test_the_worlds_rows_are_the_messages_bytes(n, seed, t, extras, battery):
     measured = [int(x) if x % 3 else None for x in rng.integers(0, t + 1, n)]
     rows = State.encode_rows(ids, t, p, v, q, w, measured)
     assert rows == [State(i, t, p[k], v[k], q[k], w[k], measured_ns=measured[k]).to_bytes() for k, i in enumerate(ids)]
+    assert rows == [State.encode_row(i, t, p[k].tolist(), v[k].tolist(), q[k].tolist(), w[k].tolist(), measured[k])
+                    for k, i in enumerate(ids)]
     assert State.encode_rows(ids, t, p, v, q, w) == [State(i, t, p[k], v[k], q[k], w[k]).to_bytes()
                                                      for k, i in enumerate(ids)]
     opt = dict(air_mps=air, downwash_mps=down, rotor_radps=rotor) if extras else None

@@ -347,7 +347,7 @@ class State:
         P, V, Q, W = p.tolist(), v.tolist(), q.tolist(), w.tolist()
         t = int(t_ns)
         m = measured_ns or [None] * len(ids)
-        return [_pack(_state_fields(int(i), t, P[k], V[k], Q[k], W[k], m[k])) for k, i in enumerate(ids)]
+        return [State.encode_row(i, t, P[k], V[k], Q[k], W[k], m[k]) for k, i in enumerate(ids)]
 
     @staticmethod
     def encode_row(i: int, t_ns: int, p: list[float], v: list[float], q: list[float], w: list[float],

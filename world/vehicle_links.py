@@ -63,8 +63,8 @@ class VehicleLinks:
         t = int(t_ns)
         ids = list(ids)
         rows = list(zip(p.tolist(), v.tolist(), q.tolist(), w.tolist(), strict=True))
-        for i, b, row in zip(ids, State.encode_rows(ids, t, p, v, q, w), rows, strict=True):
-            self.state.submit(t, MOCAP_NODE + i, b, key_suffix="state")
+        for i, row in zip(ids, rows, strict=True):
+            self.state.submit(t, MOCAP_NODE + i, State.encode_row(i, t, *row), key_suffix="state")
             self._in_flight[(i, t)] = row  # what the payload holds, so a delivery needs no decoding
         for d in self.state.pop_due(t):
             i = d.src - MOCAP_NODE
