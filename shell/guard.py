@@ -21,6 +21,7 @@ the agent gives that neighbour weight 0 as for a failure, until one of its plans
 from __future__ import annotations
 
 import functools
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -136,9 +137,8 @@ class PlanGuard:
         if prev is None:
             return ACCEPT
         lim = self.limits
-        a = poly.evaluate(now_ns)[:3]
-        b = prev.poly.evaluate(now_ns)[:3]
-        d = float(np.linalg.norm(a - b))
+        a, b = poly.value_at(now_ns), prev.poly.value_at(now_ns)
+        d = math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2])
         age_s = max(0.0, (now_ns - prev.plan.t_ns) * 1e-9)
         allowed = lim.jump_m + lim.drift_mps * age_s
         if d > allowed:

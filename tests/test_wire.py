@@ -249,6 +249,20 @@ def test_poly_vector_matches_scalar_and_horner():
     assert math.isclose(p.evaluate(p.t0_ns + 300_000_000)[0], sum(c[j] * tau**j for j in range(len(c))), rel_tol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_poly_value_at_is_evaluate_to_the_bit(seed):
+    """value_at (the guard's jump test, no derivative tables) gives evaluate's numbers exactly: inside, on the
+    knots, before the start and after the end (held)."""
+    p = _random_poly(seed)
+    ts = [p.t0_ns - 10**9, p.t0_ns, p.t_end_ns, p.t_end_ns + 10**9]
+    ts += [p.t0_ns + int(round(k * 1e9)) for k in p.knots_s.tolist()]
+    ts += np.random.default_rng(seed).integers(p.t0_ns, p.t_end_ns, 20).tolist()
+    for t in ts:
+        fresh = PiecewisePolynomial(p.t0_ns, p.durations_s, p.coeffs)  # no tables built yet
+        assert fresh.value_at(int(t)) == p.evaluate(int(t)).tolist(), t
+        assert "_rows" not in vars(fresh) and "_dcoeffs" not in vars(fresh)
+
+
 def test_poly_window_and_trim_are_the_same_plan_where_they_are_sent_for():
     """A broadcast sends the segments overlapping [t, t + span] at the lowest exact degree: the same values
     and derivatives over that span (to the integer-ns start), fewer bytes (a leader's course, a hold)."""

@@ -169,6 +169,19 @@ class PiecewisePolynomial:
                 out[r] = [0.0] * len(out[r])  # held end value, zero derivatives: never extrapolated
         return out
 
+    def value_at(self, t_ns: int) -> list[float]:
+        """The value (derivative 0) at one fleet time as floats, from the coefficients themselves: the numbers
+        of ``evaluate(t_ns)`` to the bit, without building the derivative tables (the plan guard's jump test
+        of every new plan heard: a neighbour's plan is otherwise only sampled in batches)."""
+        k, tau, _ = self._locate_scalar(t_ns)
+        out = []
+        for cs in self.coeffs[k].tolist():
+            acc = 0.0
+            for c in reversed(cs):
+                acc = acc * tau + c
+            out.append(acc)
+        return out
+
     def _scalar_row(self, t_ns, derivative: int) -> list[float]:
         """One derivative at one time, as floats (the rows of :meth:`derivatives_list`)."""
         k, tau, inside = self._locate_scalar(t_ns)
