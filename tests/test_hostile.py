@@ -309,9 +309,13 @@ def test_a_hostile_publisher_does_not_take_the_fleet_down(children, tmp_path):
           f"{rss.peak_mb:.0f} MB", file=sys.stderr)
     assert flood >= 0.5 * clean, (clean, flood)
 
-    # --- the recorder stays small whatever arrives; what it did not write it counted
-    assert rss.samples > 20 and rss.peak_mb < 200, rss.peak_mb
+    # --- the recorder stays small whatever arrives; what it did not write it counted. Its own memory, the queue
+    # to its writer, never held a huge message (peak 17-56 kB measured; one of the 30 MB events is 30 000 kB). Its
+    # process also holds what Zenoh reassembles of the seven 30 MB events sent back to back: 114-124 MB alone, 232 MB
+    # once in a loaded suite (stop 19); keeping all seven would be ~70 MB of process + 210 MB.
     rec = _final(run, "recorder_end", "recorder")
+    assert rec["queue_peak_bytes"] < 1_000_000, rec["queue_peak_bytes"]
+    assert rss.samples > 20 and rss.peak_mb < 270, rss.peak_mb
     rec_dropped = Counter()
     for per_key in rec["dropped"].values():
         rec_dropped.update(per_key)
