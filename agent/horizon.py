@@ -57,7 +57,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from math import comb, factorial
+from math import comb
 
 import numpy as np
 
@@ -69,7 +69,7 @@ from formflight.agent.separation import (
     column_points,
 )
 from formflight.wire.formation_change import smoothstep_array
-from formflight.wire.poly import PiecewisePolynomial
+from formflight.wire.poly import PiecewisePolynomial, derivative_basis
 
 _FAR_M = 1e4  # an obstacle sample moved this far is out of every row
 
@@ -158,21 +158,6 @@ def _ends_at_rest(plan: PiecewisePolynomial) -> bool:
     return bool(np.abs(c @ _end_rate_weights(c.shape[1], float(plan.durations_s[-1]))).max() < _REST_TOL)
 
 
-@lru_cache(maxsize=16)
-def _derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index and factor tables with d^r/dτ^r τ^p = fall[r, p] · τ^idx[r, p] (fall = 0 where p < r)."""
-    p = np.arange(n1)
-    idx = np.zeros((up_to + 1, n1), dtype=np.intp)
-    fall = np.zeros((up_to + 1, n1))
-    for r in range(up_to + 1):
-        ok = p >= r
-        idx[r, ok] = p[ok] - r
-        fall[r, ok] = [factorial(i) // factorial(i - r) for i in p[ok]]
-    idx.setflags(write=False)
-    fall.setflags(write=False)
-    return idx, fall
-
-
 def _batch_samples(plans: Sequence[PiecewisePolynomial], t_ns: int, offsets_s: np.ndarray, up_to: int) -> np.ndarray:
     """(J, P, up_to + 1, axes): derivatives 0..up_to of each plan at t_ns + offsets, in one batch (a plan
     holds its end value outside its span, derivatives 0), as ``PiecewisePolynomial.evaluate`` gives them."""
@@ -197,7 +182,7 @@ def _batch_samples(plans: Sequence[PiecewisePolynomial], t_ns: int, offsets_s: n
     pw[:, 0] = 1.0
     pw[:, 1:] = tau[:, None]
     np.multiply.accumulate(pw, axis=1, out=pw)
-    idx, fall = _derivative_basis(n1, up_to)
+    idx, fall = derivative_basis(n1, up_to)
     vals = np.matmul(pw[:, idx] * fall, stack[seg].transpose(0, 2, 1))  # (J·P, up_to + 1, axes)
     vals = vals.reshape(len(plans), offsets_s.size, up_to + 1, n_ax)
     out_of_span = ~np.stack(inside)
@@ -331,7 +316,7 @@ class RecedingHorizonPlanner:
     # -- desired state ---------------------------------------------------------------------------------
 
     def _basis(self, n1: int) -> tuple[np.ndarray, np.ndarray]:
-        return _derivative_basis(n1, self._k)
+        return derivative_basis(n1, self._k)
 
     def _tables_for(self, plans: list[PiecewisePolynomial], n1: int):
         """The plans' coefficients stacked over all their M segments, (M, 4, n1) (zero-padded to the

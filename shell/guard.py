@@ -20,7 +20,6 @@ the agent gives that neighbour weight 0 as for a failure, until one of its plans
 
 from __future__ import annotations
 
-import functools
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ import numpy as np
 
 from formflight.shell.lockstep import ACCEPT, Sessions, Verdict
 from formflight.wire.messages import PLAN_MAX_SEGMENTS, Plan
-from formflight.wire.poly import PiecewisePolynomial
+from formflight.wire.poly import PiecewisePolynomial, derivative_basis
 from formflight.wire.scenario import Scenario
 
 __all__ = ["PlanLimits", "PlanGuard", "PlanVerdict", "RateLimit", "BoundedCounter", "CONTENT_REASONS", "plan_guard"]
@@ -117,6 +116,7 @@ class PlanGuard:
         pos = p.coeffs[:, :3, :]  # (m, 3, n+1)
         n1 = pos.shape[2]
         powers = tau[:, :, None] ** np.arange(n1)  # (m, S, n+1)
+        fall = derivative_basis(n1, 3)[1]
         z = np.matmul(powers, pos[:, 2, :, None])  # (m, S, 1)
         if float(z.min()) < lim.min_z_m:
             return Verdict(False, "below_ground", f"Plan from robot {p.id}: z reaches {float(z.min()):.2f} m "
@@ -125,7 +125,7 @@ class PlanGuard:
                                      (3, "jerk", lim.max_jerk_mps3, "m/s³")):
             if r >= n1:  # a polynomial of lower degree: this derivative (and every higher one) is zero
                 break
-            d = np.matmul(powers[:, :, : n1 - r], (pos[:, :, r:] * _falling(n1, r)).transpose(0, 2, 1))  # (m, S, 3)
+            d = np.matmul(powers[:, :, : n1 - r], (pos[:, :, r:] * fall[r, r:]).transpose(0, 2, 1))  # (m, S, 3)
             peak = float(np.sqrt(np.max(np.einsum("msa,msa->ms", d, d))))
             if not peak <= bound:
                 return Verdict(False, name, f"Plan from robot {p.id}: peak {name} {peak:.3g} {unit} beyond the "
@@ -190,17 +190,6 @@ class PlanGuard:
     @property
     def total_refused(self) -> int:
         return sum(self.refused.values())
-
-
-@functools.lru_cache(maxsize=64)
-def _falling(n1: int, r: int) -> np.ndarray:
-    """(n1 - r,) the factors k!/(k - r)! of powers k = r .. n1 - 1 in the r-th derivative (read-only, cached)."""
-    k = np.arange(r, n1)
-    f = np.ones(n1 - r)
-    for i in range(r):
-        f *= k - i
-    f.setflags(write=False)
-    return f
 
 
 def plan_guard(s: Scenario, tick_ns: int) -> PlanGuard:

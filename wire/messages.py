@@ -191,6 +191,18 @@ def _state_fields(i: int, t_ns: int, p: list[float], v: list[float], q: list[flo
     return d
 
 
+def _truth_fields(state: dict[str, Any], f: list[float], optional: list[tuple[str, list[float]]],
+                  battery_v: float | None) -> dict[str, Any]:
+    """A truth's map: the state's, then ``f``, the optional vectors present (in _TRUTH_OPTIONAL's order) and the
+    battery voltage (one definition for the message and the world's rows)."""
+    state["f"] = f
+    for name, vec in optional:
+        state[name] = vec
+    if battery_v is not None:
+        state["battery_v"] = battery_v
+    return state
+
+
 def _frozen_array(a, shape: tuple[int, ...] | None = None) -> np.ndarray:
     out = np.array(a, dtype=float)
     if shape is not None and out.shape != shape:
@@ -400,13 +412,9 @@ class Truth(State):
                 object.__setattr__(self, name, _frozen_array(getattr(self, name), (n,)))
 
     def to_bytes(self) -> bytes:
-        d = {**self._fields(), "f": _vec(self.f)}
-        for name, _ in _TRUTH_OPTIONAL:
-            if getattr(self, name) is not None:
-                d[name] = _vec(getattr(self, name))
-        if self.battery_v is not None:
-            d["battery_v"] = float(self.battery_v)
-        return _pack(d)
+        opt = [(name, _vec(getattr(self, name))) for name, _ in _TRUTH_OPTIONAL if getattr(self, name) is not None]
+        return _pack(_truth_fields(self._fields(), _vec(self.f), opt,
+                                   None if self.battery_v is None else float(self.battery_v)))
 
     @staticmethod
     def encode_rows(ids: list[int], t_ns: int, p: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray,
@@ -422,12 +430,8 @@ class Truth(State):
         out = []
         for k, i in enumerate(ids):
             d = _state_fields(int(i), t, P[k], V[k], Q[k], W[k], None)
-            d["f"] = F[k]
-            for name, rows in opt:
-                d[name] = rows[k]
-            if bat is not None:
-                d["battery_v"] = bat[k]
-            out.append(_pack(d))
+            out.append(_pack(_truth_fields(d, F[k], [(name, rows[k]) for name, rows in opt],
+                                           None if bat is None else bat[k])))
         return out
 
     @classmethod

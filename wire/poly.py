@@ -15,7 +15,7 @@ from math import factorial
 
 import numpy as np
 
-__all__ = ["PiecewisePolynomial", "MAX_DERIVATIVE", "horner", "derivative_coeffs"]
+__all__ = ["PiecewisePolynomial", "MAX_DERIVATIVE", "horner", "derivative_coeffs", "derivative_basis"]
 
 MAX_DERIVATIVE = 4
 
@@ -47,6 +47,23 @@ def horner(coeffs: np.ndarray, tau: np.ndarray) -> np.ndarray:
     for k in range(coeffs.shape[-1] - 1, -1, -1):
         out = out * tau + coeffs[..., k]
     return out
+
+
+@lru_cache(maxsize=64)
+def derivative_basis(n1: int, up_to: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index and factor tables with d^r/dτ^r τ^p = fall[r, p] · τ^idx[r, p] (fall = 0 where p < r): derivatives
+    0..up_to of n1 ascending powers from the powers themselves (the horizon's batched samples, the guard's
+    envelope). Read-only, cached."""
+    p = np.arange(n1)
+    idx = np.zeros((up_to + 1, n1), dtype=np.intp)
+    fall = np.zeros((up_to + 1, n1))
+    for r in range(up_to + 1):
+        ok = p >= r
+        idx[r, ok] = p[ok] - r
+        fall[r, ok] = [factorial(i) // factorial(i - r) for i in p[ok]]
+    idx.setflags(write=False)
+    fall.setflags(write=False)
+    return idx, fall
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,15 +172,7 @@ class PiecewisePolynomial:
         rows = self._rows[k]
         # Horner's rule per derivative and axis, on the derivative's own powers (its highest first):
         # a leading run of zeros would leave the sum at exactly 0.0, so the result is that of the padded table.
-        out = []
-        for r in range(up_to + 1):
-            row = []
-            for cs in rows[r]:
-                acc = 0.0
-                for c in cs:
-                    acc = acc * tau + c
-                row.append(acc)
-            out.append(row)
+        out = [_horner_floats(rows[r], tau) for r in range(up_to + 1)]
         if not inside:
             for r in range(1, up_to + 1):
                 out[r] = [0.0] * len(out[r])  # held end value, zero derivatives: never extrapolated
@@ -174,13 +183,7 @@ class PiecewisePolynomial:
         of ``evaluate(t_ns)`` to the bit, without building the derivative tables (the plan guard's jump test
         of every new plan heard: a neighbour's plan is otherwise only sampled in batches)."""
         k, tau, _ = self._locate_scalar(t_ns)
-        out = []
-        for cs in self.coeffs[k].tolist():
-            acc = 0.0
-            for c in reversed(cs):
-                acc = acc * tau + c
-            out.append(acc)
-        return out
+        return _horner_floats([cs[::-1] for cs in self.coeffs[k].tolist()], tau)
 
     def _scalar_row(self, t_ns, derivative: int) -> list[float]:
         """One derivative at one time, as floats (the rows of :meth:`derivatives_list`)."""
@@ -188,13 +191,7 @@ class PiecewisePolynomial:
         cols = self._rows[k][derivative]
         if derivative > 0 and not inside:
             return [0.0] * len(cols)
-        out = []
-        for cs in cols:
-            acc = 0.0
-            for c in cs:
-                acc = acc * tau + c
-            out.append(acc)
-        return out
+        return _horner_floats(cols, tau)
 
     def _locate_scalar(self, t_ns) -> tuple[int, float, bool]:
         """Segment, local time and inside-span flag of one fleet time (as :meth:`_locate`, in floats)."""
@@ -249,3 +246,14 @@ class PiecewisePolynomial:
         if n1 == self.coeffs.shape[2]:
             return self
         return PiecewisePolynomial(self.t0_ns, self.durations_s, self.coeffs[:, :, :n1])
+
+
+def _horner_floats(cols: list[list[float]], tau: float) -> list[float]:
+    """Horner's rule in plain floats, one axis per row of coefficients given highest power first."""
+    out = []
+    for cs in cols:
+        acc = 0.0
+        for c in cs:
+            acc = acc * tau + c
+        out.append(acc)
+    return out
