@@ -148,6 +148,7 @@ class TickBarrier:
         self.silent_ticks: dict[str, int] = dict.fromkeys(self.members, 0)
         self.timeouts = 0
         self._report_every = int(report_every)
+        self._open_t, self._answered = None, 0  # complete(): the tick asked and its members answered so far
 
     def answer(self, name: str, t_ns: int, horizon_ns: int | None = None) -> bool:
         """``name`` has answered every tick up to ``t_ns``. With ``horizon_ns`` (the latest tick this
@@ -164,7 +165,17 @@ class TickBarrier:
         return [n for n in self.members if mk.latest(n) < t_ns and lv.expected(n)]
 
     def complete(self, t_ns: int) -> bool:
-        return not self.waiting(t_ns)
+        """Whether nobody owes tick ``t_ns`` an answer. Asked at every wake-up while a tick is open (the
+        world: once per command at N robots), so it skips the members already known to have answered this
+        tick (an answer only moves forward) and stops at the first still owing one."""
+        if t_ns != self._open_t:
+            self._open_t, self._answered = t_ns, 0
+        members, mk, k = self.members, self.markers, self._answered
+        while k < len(members) and mk.latest(members[k]) >= t_ns:
+            k += 1
+        self._answered = k
+        lv = self.liveliness
+        return all(mk.latest(n) >= t_ns or not lv.expected(n) for n in members[k:])
 
     def timed_out(self, t_ns: int) -> BarrierTimeout | None:
         """The wall-clock timeout passed at tick ``t_ns``: book each member still waiting as silent

@@ -55,6 +55,34 @@ def test_barrier_opens_when_every_live_member_answered():
     assert "agent/2" not in b.waiting(3 * TICK) and "agent/2" in b.waiting(6 * TICK)
 
 
+def test_complete_is_the_waiting_list_being_empty_through_answers_deaths_and_returns():
+    """complete() skips the members it already saw answer the open tick: it must still say exactly what
+    waiting() says, whatever the order of answers, deaths, returns and ticks (the world asks it once per
+    command at 64 robots)."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    names = [agent_name(i) for i in range(1, 9)]
+    lv = _fleet(*names)
+    b = TickBarrier(names, lv)
+    t, seen = 0, {True: 0, False: 0}
+    for _ in range(3000):
+        u = rng.random()
+        n = names[int(rng.integers(len(names)))]
+        if u < 0.6:
+            b.answer(n, t + TICK * int(rng.integers(-1, 2)))
+        elif u < 0.7:
+            lv.on_change(n, bool(rng.random() < 0.5))
+        elif u < 0.8:
+            t += TICK
+        elif u < 0.85:
+            t = max(0, t - TICK)  # an older tick asked again
+        got = b.complete(t)
+        assert got == (not b.waiting(t)), (t, b.waiting(t))
+        seen[got] += 1
+    assert min(seen.values()) > 300, seen  # both answers exercised
+
+
 def test_markers_only_move_forward():
     m = DoneMarkers()
     assert m.latest("x") == -1

@@ -112,6 +112,43 @@ def test_lab_vehicle_links_default_and_overrides():
     assert given.cmd.config.params(1, 0).delay_ms == 3.0 and given.state is None  # [netem.vehicle] wins
 
 
+def test_the_command_link_delivers_the_commands_decoded_on_arrival():
+    """The lab's command link (ρ 0.98, 7.8 ± 5 ms): each command delivered is the one the world decoded and
+    checked when it arrived (no second decode), in the link's order and with the link's losses; one no
+    longer kept (more than _CMD_KEEP sent since) is read back from its payload, equal to it."""
+    from formflight.wire.messages import Command
+
+    links = VehicleLinks.from_scenario(load_scenario("single", ['world.preset="lab"']), [1])
+    sent, got = {}, []
+    for k in range(400):
+        t = k * 10_000_000
+        b = Command(id=1, seq=k + 1, t_ns=t, mode="attitude", thrust=4.9 + 1e-3 * k, q_d=(1.0, 0.0, 0.0, 0.0),
+                    w_d=(0.0, 0.0, 0.01 * k), f=(0.0,) * 4).to_bytes()
+        msg = Command.from_bytes(b)
+        sent[msg.seq] = msg
+        links.send_command(t, 1, b, msg)
+        for ms in range(10):
+            got += links.commands_due(t + ms * 1_000_000)
+    stats = links.cmd.stats()[(1, 0)]
+    # ρ = 0.98: the link's own counts (a seeded draw), every delivery handed over, and some lost.
+    assert len(got) == stats.delivered == stats.sent - stats.dropped_loss - stats.in_flight and stats.dropped_loss > 0
+    print(f"command link: {stats.sent} sent, {stats.delivered} delivered, {stats.dropped_loss} lost")
+    assert all(m is sent[m.seq] for m in got)  # the very objects decoded on arrival
+    # Held past the last _CMD_KEEP sends (500 ms on the link, 60 sent): decoded again from its payload.
+    slow = VehicleLinks.from_scenario(load_scenario("single", ['world.preset="lab"', "netem.vehicle.cmd.delay_ms=500",
+                                                               "netem.vehicle.cmd.jitter_ms=0",
+                                                               "netem.vehicle.cmd.success_prob=1.0"]), [1])
+    kept = {}
+    for k in range(60):
+        b = Command(id=1, seq=k + 1, t_ns=k * 10_000_000, mode="attitude", thrust=5.0, q_d=(1.0, 0.0, 0.0, 0.0),
+                    w_d=(0.0, 0.0, 0.001 * k), f=(0.0,) * 4).to_bytes()
+        kept[k + 1] = (b, Command.from_bytes(b))
+        slow.send_command(k * 10_000_000, 1, b, kept[k + 1][1])
+    late = slow.commands_due(600_000_000)
+    assert [m.seq for m in late] == list(range(1, 12))  # sent at 0-100 ms
+    assert all(m is not kept[m.seq][1] and m.to_bytes() == kept[m.seq][0] for m in late)
+
+
 # ------------------------------------------------------------------------------------------- rotors
 
 

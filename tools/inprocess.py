@@ -85,15 +85,15 @@ def fly_in_process(s: Scenario) -> InProcessRun:
                 msg = Command(id=i, seq=tick + 1, t_ns=t_ns, mode=out.mode, thrust=out.thrust_n, q_d=out.q_d,
                               w_d=out.w_d, f=out.f)
                 if links.cmd is not None:
-                    links.cmd.submit(t_ns, i, msg.to_bytes(), key_suffix="cmd")
+                    b = msg.to_bytes()
+                    links.send_command(t_ns, i, b, Command.from_bytes(b))  # as the world has it
                 else:
                     _apply(world, ids.index(i), msg)
         if t_ns >= s.duration_ns:
             break
         for _ in range(tick_ns // _MS):
             if links.cmd is not None:
-                for d in links.cmd.pop_due(world.t_ns):
-                    m = Command.from_bytes(d.payload)
+                for m in links.commands_due(world.t_ns):
                     _apply(world, ids.index(m.id), m)
             world.step(1)
     return InProcessRun(np.array(ts, dtype=np.int64), {i: np.array(v) for i, v in truth.items()}, plans, cost, agents)

@@ -138,7 +138,7 @@ class _World:
                 continue
             if self.links.cmd is not None:
                 # The command's arrival answers the tick; its content crosses the impaired link.
-                self.links.cmd.submit(t_ns, msg.id, rec.payload, key_suffix="cmd")
+                self.links.send_command(t_ns, msg.id, rec.payload, msg)
             else:
                 self._apply(msg, t_ns)
 
@@ -164,8 +164,8 @@ class _World:
             self.core.step(self.steps_per_tick)
             return
         for _ in range(self.steps_per_tick):
-            for d in self.links.cmd.pop_due(self.core.t_ns):
-                self._apply(Command.from_bytes(d.payload), self.core.t_ns)
+            for msg in self.links.commands_due(self.core.t_ns):
+                self._apply(msg, self.core.t_ns)
             self.core.step(1)
 
     def publish(self, tick: int, t_ns: int, epoch_ns: int) -> None:

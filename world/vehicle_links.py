@@ -13,6 +13,7 @@ preset's default), which supplies the lab's ZigBee command link and mocap state 
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from formflight.netem.link import LinkModel
-from formflight.wire.messages import State
+from formflight.wire.messages import Command, State
 from formflight.wire.netem_config import NetemConfig
 from formflight.wire.scenario import Scenario
 
@@ -31,6 +32,7 @@ MOCAP_NODE = 1000  # robot i's samples leave from node MOCAP_NODE + i: one state
 # Streams of their own, apart from the robot-to-robot links netem draws with the same seed.
 _CMD_SEED_KEY, _STATE_SEED_KEY = 0x434D44, 0x535441
 _KEEP_NS = 2_000_000_000  # a sample's row is kept this long for its delivery (then decoded from the payload)
+_CMD_KEEP = 16  # a robot's last commands kept decoded for their delivery (a lost one ages out; a miss decodes)
 
 
 @dataclass
@@ -39,6 +41,7 @@ class VehicleLinks:
     state: LinkModel | None = None
     _last: dict[int, tuple[int, tuple]] = field(default_factory=dict)  # robot -> (stamp, row) delivered last
     _in_flight: dict[tuple[int, int], tuple] = field(default_factory=dict)  # (robot, stamp) -> row sent
+    _cmd_sent: dict[int, deque] = field(default_factory=dict)  # robot -> its last (payload, Command) sent
 
     @classmethod
     def from_scenario(cls, s: Scenario, vehicle_ids: Sequence[int]) -> VehicleLinks:
@@ -82,6 +85,26 @@ class VehicleLinks:
             # Until the first sample gets through, the agent sees the current one (it must answer).
             measured, got = self._last.get(i, (t, row))
             out.append(State.encode_row(i, t, *got, measured_ns=measured))
+        return out
+
+    def send_command(self, t_ns: int, robot: int, payload: bytes, msg: Command) -> None:
+        """Robot ``robot``'s command (its ``payload`` as received, already decoded and checked as ``msg``)
+        leaves over the command link at ``t_ns``."""
+        assert self.cmd is not None
+        self.cmd.submit(t_ns, robot, payload, key_suffix="cmd")
+        sent = self._cmd_sent.get(robot)
+        if sent is None:
+            sent = self._cmd_sent[robot] = deque(maxlen=_CMD_KEEP)
+        sent.append((payload, msg))
+
+    def commands_due(self, t_ns: int) -> list[Command]:
+        """The commands the command link delivers at or before ``t_ns``, in delivery order: each the one
+        decoded when it was sent (the same payload object), decoded again only when it is no longer kept."""
+        assert self.cmd is not None
+        out = []
+        for d in self.cmd.pop_due(t_ns):
+            msg = next((m for b, m in self._cmd_sent.get(d.src, ()) if b is d.payload), None)
+            out.append(msg if msg is not None else Command.from_bytes(d.payload))
         return out
 
     def stats(self) -> dict[str, Any]:
