@@ -19,6 +19,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -36,6 +39,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -54,6 +60,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -66,6 +75,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -78,6 +90,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -90,6 +105,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"
@@ -102,6 +120,9 @@ services:
     restart: "no"
     environment:
       PYTHONUNBUFFERED: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
     depends_on:
       certs:
         condition: "service_completed_successfully"

@@ -17,6 +17,7 @@ from formflight.wire.keys import Keys, parse_key
 from formflight.wire.messages import MAP_MARKERS, MESSAGE_TYPES, Event, WireError, max_payload, precheck
 
 __all__ = [
+    "MATH_THREADS_ENV",
     "add_process_args",
     "add_transport_args",
     "add_scenario_args",
@@ -247,6 +248,14 @@ class Rejects:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+
+# Every fleet process does its linear algebra on one thread (set in its environment before numpy loads:
+# the launcher's children, the compose file, the image). OpenBLAS otherwise takes one thread per CPU the
+# process may use, and the thread count changes a blocked product's summation order: a lockstep run's
+# numbers would then depend on the machine's cores and the launcher's pinning (1e-9 m apart, measured),
+# and a robot's small products gain nothing from a second thread. A variable the user set wins.
+MATH_THREADS_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def decode(rec: Received, rejects: Rejects, now_ns: int | None = None,

@@ -19,9 +19,9 @@ from tests.conftest import SCENARIOS
 _NS = 1_000_000_000
 
 
-def _fly(children, tmp_path, name, overrides=(), scenario="formation.toml"):
+def _fly(children, tmp_path, name, overrides=(), scenario="formation.toml", up_args=()):
     out = tmp_path / name
-    args = ["-m", "formflight", "up", str(SCENARIOS / scenario), "--out", str(out), "--no-progress"]
+    args = ["-m", "formflight", "up", str(SCENARIOS / scenario), "--out", str(out), "--no-progress", *up_args]
     for o in overrides:
         args += ["--set", o]
     p = children.start(args, log=tmp_path / f"{name}.log")

@@ -15,14 +15,17 @@ _NS = 1_000_000_000
 
 @pytest.mark.timeout(300)
 def test_lockstep_runs_with_the_same_seed_are_identical(children, tmp_path):
+    """The same seed, the same bytes — whichever CPUs the processes ran on: the formation (followers' QPs,
+    the lab plant) once pinned one process per CPU and once left to the scheduler (the launcher gives every
+    process one linear-algebra thread: shell.runtime.MATH_THREADS_ENV)."""
     o = ["leader.duration_s=3", "fleet.seed=7"]
-    runs = [_fly(children, tmp_path, f"det{k}", o, scenario="single.toml") for k in range(2)]
+    runs = [_fly(children, tmp_path, f"det_{pin}", o, up_args=("--pin-cpus", pin)) for pin in ("on", "off")]
     streams = []
     for _, run in runs:
         msgs = [(topic, t, payload) for topic, t, payload in iter_messages(run.path)
                 if topic.rsplit("/", 2)[-2] in ("truth", "state", "cmd", "plan")]
         streams.append(sorted(msgs))
-    assert len(streams[0]) > 1000
+    assert len(streams[0]) > 10000
     assert streams[0] == streams[1]
     other = _fly(children, tmp_path, "det_other_seed", ["leader.duration_s=3", "fleet.seed=8"], scenario="single.toml")
     state = [p for topic, _, p in sorted(iter_messages(other[1].path, topic_glob="**/state/1"))]

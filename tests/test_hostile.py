@@ -468,6 +468,9 @@ def _chaos(children, tmp_path, seed: int, sets=()) -> None:
     summ = json.loads((out / "summary.json").read_text())
     assert summ["complete"] is True, summ["reason"]
     assert [d["process"] for d in summ["process_deaths"]] == [f"agent{victim}"]
+    # Realtime is left to the scheduler: no process pinned (each may run on every CPU the launcher may).
+    assert summ["cpu_pinning"] is None
+    assert all(p["cpus"] in (sorted(os.sched_getaffinity(0)), None) for p in summ["processes"].values())
     run = load_run(out)
     t = run.truth_t[victim]
     z = run.truth_p[victim][:, 2]

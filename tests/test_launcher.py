@@ -84,3 +84,18 @@ def test_ctrl_c_stops_everything_and_finishes_the_log(children, tmp_path):
     assert not [k for k in kids if _cmdline(k)], "every process was stopped"
     counts = channel_counts(out / "run.mcap")
     assert counts["formflight/single/clock"] >= 100
+
+
+def test_cpu_pinning_is_for_a_lockstep_fleet_of_more_processes_than_cpus():
+    from formflight.tools.launch import pinned_cpus
+
+    cpus = sorted(os.sched_getaffinity(0))
+    many = len(cpus) + 1
+    if len(cpus) > 1:
+        assert pinned_cpus("auto", many, lockstep=True) == cpus
+        assert pinned_cpus("on", 2, lockstep=False) == cpus  # asked for: pinned whatever the fleet
+    assert pinned_cpus("auto", len(cpus), lockstep=True) is None  # no more processes than CPUs
+    assert pinned_cpus("auto", many, lockstep=False) is None  # realtime: the scheduler's
+    assert pinned_cpus("off", many, lockstep=True) is None
+    with pytest.raises(ValueError, match="pin_cpus 'always': one of auto, on, off"):
+        pinned_cpus("always", many, lockstep=True)

@@ -6,6 +6,7 @@ truth, the world's, recorder's and agents' end events) and its summary.json (sta
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -83,6 +84,13 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     procs = summ["processes"]
     assert all(procs[f"agent{r.id}"]["startup_s"] is not None and procs[f"agent{r.id}"]["rss_peak_mb"] > 10
                for r in scen.robot)
+    # More processes than CPUs in lockstep: each ran on one CPU (as the kernel had it), spread evenly.
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1:
+        assert summ["cpu_pinning"] == cpus
+        assert all(len(p["cpus"]) == 1 for p in procs.values()), procs
+        per_cpu = [sum(p["cpus"] == [c] for p in procs.values()) for c in cpus]
+        assert max(per_cpu) - min(per_cpu) <= 1, per_cpu
     return figures
 
 

@@ -389,11 +389,12 @@ def _load() -> tuple[float, float, float]:
 
 def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, duration_s: float = 8.0,
                 rho: float | None = None, out_dir: Path | None = None,
-                progress: Any = None) -> dict[str, dict[str, Any]]:
+                progress: Any = None, pin_cpus: str = "auto") -> dict[str, dict[str, Any]]:
     """The fleet at N robots (issue 11): a ``grid`` of N (the leader and N-1 followers each hearing its
     ``neighbours`` nearest, ``formflight scenario``), the paper's course of ``duration_s``, lockstep, the lab
     plant, flown through the real processes one N after another; every figure read from its summary.json.
-    ``rho``: through netem with that success probability (else each robot listens directly). ``{N: figures}``.
+    ``rho``: through netem with that success probability (else each robot listens directly); ``pin_cpus``:
+    the launcher's (``formflight up --pin-cpus``). ``{N: figures}``.
     """
     from formflight.tools.launch import LaunchConfig, launch
     from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
@@ -410,11 +411,12 @@ def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, dur
             load0 = _load()
             t0 = time.monotonic()
             rc = launch(LaunchConfig(scenario_path=scen_file, out_dir=run, progress=False, log_level="WARNING",
-                                     print_summary=False, startup_timeout_s=120.0))
+                                     print_summary=False, startup_timeout_s=120.0, pin_cpus=pin_cpus))
             wall = time.monotonic() - t0
             summ = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
             res[str(n)] = r = _scale_figures(summ, n)
-            r.update(exit=rc, launch_wall_s=wall, load_before=load0, load_after=_load(), cores=os.cpu_count())
+            r.update(exit=rc, launch_wall_s=wall, load_before=load0, load_after=_load(), cores=os.cpu_count(),
+                     cpu_pinning=summ.get("cpu_pinning"))
             if progress is not None:
                 progress(n, r)
     return res
@@ -550,6 +552,8 @@ def scale_plot(res: dict[str, dict[str, Any]], path: Path) -> Path:
 
 def scale_main(argv: Sequence[str]) -> int:
     """``formflight bench scale``."""
+    from formflight.tools.launch import PIN_MODES
+
     ap = argparse.ArgumentParser(prog="formflight bench scale",
                                  description="the fleet at N robots (grid, k nearest heard, lockstep, the lab "
                                              "plant), one N after another; docs/performance.md")
@@ -558,6 +562,8 @@ def scale_main(argv: Sequence[str]) -> int:
     ap.add_argument("--duration-s", type=float, default=8.0, help="the leader's course (s, default 8)")
     ap.add_argument("--rho", type=float, default=None, help="through netem with this success probability")
     ap.add_argument("--out", type=Path, default=None, help="keep the scenarios and run folders here")
+    ap.add_argument("--pin-cpus", choices=PIN_MODES, default="auto",
+                    help="the launcher's CPU pinning (formflight up --pin-cpus; default auto)")
     ap.add_argument("--plot", type=Path, default=None, help="write the curve as a PNG here")
     ap.add_argument("--json", action="store_true", help="print one JSON object (units in the key names)")
     a = ap.parse_args(argv)
@@ -575,7 +581,7 @@ def scale_main(argv: Sequence[str]) -> int:
                   f"(load {r['load_before'][0]:.1f} -> {r['load_after'][0]:.1f}, "
                   f"{r['cores']} cores; exit {r['exit']})", flush=True)
 
-    res = bench_scale(ns, a.neighbours, a.duration_s, a.rho, a.out, progress=show)
+    res = bench_scale(ns, a.neighbours, a.duration_s, a.rho, a.out, progress=show, pin_cpus=a.pin_cpus)
     if a.plot is not None:
         scale_plot(res, a.plot)
     if a.json:

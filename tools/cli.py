@@ -12,7 +12,7 @@ __all__ = ["main"]
 
 
 def _up(argv: Sequence[str]) -> int:
-    from formflight.tools.launch import LaunchConfig, launch
+    from formflight.tools.launch import PIN_MODES, LaunchConfig, launch
     from formflight.wire.scenario import DEFAULT_SCENARIO, ScenarioError
 
     ap = argparse.ArgumentParser(prog="formflight up", description="run a whole fleet on this machine")
@@ -33,6 +33,9 @@ def _up(argv: Sequence[str]) -> int:
                     help="serve the fleet live to Foxglove (WebSocket); the flight waits for the view")
     ap.add_argument("--view-port", type=int, default=8765, help="port of --view (default 8765; 0: any free port)")
     ap.add_argument("--view-host", default="127.0.0.1", help="address of --view (default 127.0.0.1)")
+    ap.add_argument("--pin-cpus", choices=PIN_MODES, default="auto",
+                    help="pin each process to one CPU, round robin (auto: a lockstep fleet of more processes than "
+                         "CPUs; docs/decisions.md)")
     ap.add_argument("--view-wait", action="store_true",
                     help="with --view: start the flight only once a Foxglove client has subscribed")
     a = ap.parse_args(argv)
@@ -49,7 +52,8 @@ def _up(argv: Sequence[str]) -> int:
     rc = launch(LaunchConfig(scenario_path=scen_path, out_dir=out, overrides=tuple(overrides),
                              progress=not a.no_progress, log_level=a.log_level, view=a.view or a.view_wait,
                              view_host=a.view_host, view_port=a.view_port, view_wait=a.view_wait,
-                             foxglove=a.foxglove, print_summary=not a.as_json, secure=a.secure))
+                             foxglove=a.foxglove, print_summary=not a.as_json, secure=a.secure,
+                             pin_cpus=a.pin_cpus))
     if a.as_json and (out / "summary.json").exists():
         print((out / "summary.json").read_text())
     return rc

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formflight.shell.runtime import MATH_THREADS_ENV
 from formflight.wire.scenario import Scenario, ScenarioError, load_scenario, scenario_path, shipped_scenarios
 
 __all__ = ["ComposeConfig", "compose", "compose_yaml", "cli", "health_cli", "IMAGE_ZENOH_DIR"]
@@ -83,7 +84,7 @@ def compose(cfg: ComposeConfig) -> dict[str, Any]:
 
     def base(name: str, command: list[str], depends: dict[str, str] | None, volumes: list[str]) -> dict[str, Any]:
         svc: dict[str, Any] = {"image": cfg.image, "command": command, "restart": "no",
-                               "environment": {"PYTHONUNBUFFERED": "1"}}
+                               "environment": {"PYTHONUNBUFFERED": "1", **MATH_THREADS_ENV}}
         if host:
             svc["network_mode"] = "host"
         deps = ({"certs": "service_completed_successfully"} if made else {}) | (depends or {})

@@ -34,6 +34,8 @@ import collections
 import contextlib
 import dataclasses
 import errno
+import functools
+import itertools
 import json
 import os
 import shutil
@@ -49,12 +51,15 @@ from pathlib import Path
 from typing import IO, Any
 
 from formflight.shell.lockstep import fleet_clock
+from formflight.shell.runtime import MATH_THREADS_ENV
 from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 
-__all__ = ["LaunchConfig", "launch", "write_json_atomic"]
+__all__ = ["LaunchConfig", "PIN_MODES", "launch", "pinned_cpus", "write_json_atomic"]
+
+PIN_MODES = ("auto", "on", "off")
 
 _TAIL_LINES = 40
 
@@ -75,6 +80,7 @@ class LaunchConfig:
     foxglove: bool = False  # write foxglove.mcap (formflight export foxglove) beside run.mcap
     print_summary: bool = True  # the human lines on stderr
     secure: bool = False
+    pin_cpus: str = "auto"  # PIN_MODES: each local process on one CPU, round robin (docs/decisions.md)
 
 
 @dataclass
@@ -89,6 +95,7 @@ class _Proc:
     spawned_at: float = field(default_factory=time.monotonic)
     ready_at: float | None = None  # when its liveliness token appeared (the launcher watches them)
     rss_peak_kb: int | None = None  # VmHWM, sampled from /proc while it runs
+    cpus: list[int] | None = None  # the CPUs it may run on, as the kernel has them (one when pinned)
 
     @property
     def token(self) -> str | None:
@@ -208,7 +215,8 @@ def _process_figures(procs: Sequence[_Proc], t_launch: float, t_first_tick: floa
     """``summary.json``'s start-up and memory figures: per process its start-up time (spawn → its liveliness
     token) and peak RSS; the fleet's start-up (launch → first tick) and the agents' RSS (median, max)."""
     per = {p.name: {"startup_s": None if p.ready_at is None else round(p.ready_at - p.spawned_at, 3),
-                    "rss_peak_mb": None if p.rss_peak_kb is None else round(p.rss_peak_kb / 1024, 1)} for p in procs}
+                    "rss_peak_mb": None if p.rss_peak_kb is None else round(p.rss_peak_kb / 1024, 1),
+                    "cpus": p.cpus} for p in procs}
     agents = sorted(p.rss_peak_kb / 1024 for p in procs if p.name.startswith("agent") and p.rss_peak_kb)
     up = [p.ready_at - p.spawned_at for p in procs if p.name.startswith("agent") and p.ready_at is not None]
     out: dict[str, Any] = {"processes": per,
@@ -230,7 +238,29 @@ def _die_with_parent() -> None:
         pass
 
 
-def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> _Proc:
+def pinned_cpus(mode: str, n_procs: int, lockstep: bool) -> list[int] | None:
+    """The CPUs the launcher's processes are pinned to, one each in the order they start (round robin), or
+    None (not pinned). ``auto`` pins a lockstep fleet of more processes than this launcher may use CPUs:
+    there every tick wakes all of them at once, and a process the scheduler moves between CPUs pays for it
+    in cold caches and cross-CPU wake-ups (docs/performance.md, stop 20). Realtime is left to the scheduler
+    (a pinned process cannot dodge a busy CPU before its deadline)."""
+    if mode not in PIN_MODES:
+        raise ValueError(f"pin_cpus {mode!r}: one of {', '.join(PIN_MODES)}")
+    cpus = sorted(os.sched_getaffinity(0))
+    if mode == "off" or len(cpus) < 2 or (mode == "auto" and not (lockstep and n_procs > len(cpus))):
+        return None
+    return cpus
+
+
+def _child_setup(cpu: int | None) -> None:
+    """Child side of fork, before exec: dies with the launcher; runs on ``cpu`` alone when pinned (its
+    threads, Zenoh's among them, inherit it)."""
+    _die_with_parent()
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+
+
+def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str], cpu: int | None = None) -> _Proc:
     log_path = logs / f"{name.replace('/', '')}.log"
     try:
         fh: IO[bytes] | None = open(log_path, "wb")  # noqa: SIM115 - the pump thread owns it
@@ -238,8 +268,12 @@ def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> _Proc
         fh = None
     p = subprocess.Popen([sys.executable, "-m", f"formflight.{args[0]}", *args[1:]], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                         preexec_fn=_die_with_parent)
+                         preexec_fn=functools.partial(_child_setup, cpu))
     proc = _Proc(name, p, log_path)
+    try:  # Popen returns once the child has exec'd: its affinity is set
+        proc.cpus = sorted(os.sched_getaffinity(p.pid))
+    except OSError:  # already gone
+        pass
     if fh is None:
         proc.log_error = f"cannot open {log_path}"
     proc.reader = threading.Thread(target=_pump, args=(proc, p.stdout, fh), name=f"log-{name}", daemon=True)
@@ -310,7 +344,7 @@ def launch(cfg: LaunchConfig) -> int:
     common = ["--scenario", str(cfg.scenario_path), "--log-level", cfg.log_level]
     for o in cfg.overrides:
         common += ["--set", o]
-    env = {**os.environ, **cfg.extra_env, "PYTHONUNBUFFERED": "1"}
+    env = {**MATH_THREADS_ENV, **os.environ, **cfg.extra_env, "PYTHONUNBUFFERED": "1"}
     procs: list[_Proc] = []
     keys = Keys(scen.fleet.name)
     progress = _Progress(scen.duration_s, cfg.progress and scen.fleet.progress)
@@ -332,11 +366,17 @@ def launch(cfg: LaunchConfig) -> int:
     t_launch = time.monotonic()
     t_first_tick: float | None = None
     stack = contextlib.ExitStack()
+    n_procs = (2 + cfg.secure + (scen.netem is not None) + cfg.view + len(scen.robot))  # router, world, recorder..
+    cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
+    order = itertools.count()
+
+    def spawn(name: str, args: list[str]) -> _Proc:
+        return _spawn(name, args, logs, env, None if cpus is None else cpus[next(order) % len(cpus)])
     try:
         secure = _Secure(out, scen, port, view=cfg.view) if cfg.secure else None
         if secure is not None:
-            router = _spawn("router", ["tools.router", "--zenoh-config", secure.config("router"),
-                                       "--log-level", cfg.log_level], logs, env)
+            router = spawn("router", ["tools.router", "--zenoh-config", secure.config("router"),
+                                      "--log-level", cfg.log_level])
             procs.append(router)
             _wait_port(port, cfg.startup_timeout_s, router)
             hub = secure.endpoint
@@ -354,7 +394,7 @@ def launch(cfg: LaunchConfig) -> int:
             watch_ep = Endpoints(connect=(hub,))
         require = ["--require", "recorder"] + (["--require", "netem"] if scen.netem is not None else [])
         require += ["--require", "view"] if cfg.view else []
-        world = _spawn("world", ["world.process", *common, *world_args, *require], logs, env)
+        world = spawn("world", ["world.process", *common, *world_args, *require])
         procs.append(world)
         if secure is None:
             _wait_port(port, cfg.startup_timeout_s, world)
@@ -370,18 +410,18 @@ def launch(cfg: LaunchConfig) -> int:
                 seen.setdefault(name, time.monotonic())
 
         stack.callback(watch_alive(session, scen.fleet.name, on_alive).undeclare)
-        procs.append(_spawn("recorder", ["tools.record", "--fleet", scen.fleet.name, "--out", str(out / "run.mcap"),
-                                         *conn("recorder")], logs, env))
+        procs.append(spawn("recorder", ["tools.record", "--fleet", scen.fleet.name, "--out", str(out / "run.mcap"),
+                                        *conn("recorder")]))
         if scen.netem is not None:
-            procs.append(_spawn("netem", ["netem.process", *common, *conn("netem")], logs, env))
+            procs.append(spawn("netem", ["netem.process", *common, *conn("netem")]))
         if cfg.view:
-            procs.append(_spawn("view", ["tools.view", *common, *conn("view"), "--host", cfg.view_host, "--port",
-                                         str(cfg.view_port), "--url-file", str(out / "view"),
-                                         *(["--wait-client"] if cfg.view_wait else [])], logs, env))
+            procs.append(spawn("view", ["tools.view", *common, *conn("view"), "--host", cfg.view_host, "--port",
+                                        str(cfg.view_port), "--url-file", str(out / "view"),
+                                        *(["--wait-client"] if cfg.view_wait else [])]))
         agents = {}
         for r in scen.robot:
-            agents[r.id] = _spawn(f"agent{r.id}", ["agent.process", *common, "--id", str(r.id),
-                                                   *conn(f"agent-{r.id}")], logs, env)
+            agents[r.id] = spawn(f"agent{r.id}", ["agent.process", *common, "--id", str(r.id),
+                                                  *conn(f"agent-{r.id}")])
             procs.append(agents[r.id])
 
         def fleet_s() -> float:
@@ -474,7 +514,7 @@ def launch(cfg: LaunchConfig) -> int:
         print(f"formflight: logs not written in {logs}: " + "; ".join(f"{k}: {v}" for k, v in bad_logs.items())
               + " (their last lines are shown above when a process died)", file=sys.stderr)
     status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary,
-                             _process_figures(procs, t_launch, t_first_tick))
+                             {**_process_figures(procs, t_launch, t_first_tick), "cpu_pinning": cpus})
     if cfg.foxglove and status == 0 and (out / "run.mcap").exists():
         from formflight.tools.export import export_foxglove
 
