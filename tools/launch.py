@@ -366,7 +366,8 @@ def launch(cfg: LaunchConfig) -> int:
     t_launch = time.monotonic()
     t_first_tick: float | None = None
     stack = contextlib.ExitStack()
-    n_procs = (2 + cfg.secure + (scen.netem is not None) + cfg.view + len(scen.robot))  # router, world, recorder..
+    # World and recorder, the router (secure), netem, the view, the agents: the processes this launcher starts.
+    n_procs = 2 + cfg.secure + (scen.netem is not None) + cfg.view + len(scen.robot)
     cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
     order = itertools.count()
 
