@@ -35,8 +35,10 @@ SCHEDULE = [
     (5.6, "cmd_seq_2e62_off"), (5.9, "cmd_junk_1e6"), (6.2, "plan_moved_5m"), (6.5, "plan_50mps"),
     (6.8, "plan_t0_2e62"), (7.1, "plan_100k_segments"), (7.4, "state_t0"), (7.7, "clock_2e63"),
     (8.0, "clock_ahead_4_9s"), (8.3, "ack_far"), (8.6, "huge_events"), (8.9, "fake_events"),
-    (9.2, "netem_config_burst"), (9.5, "distrust_burst"), (9.8, "plan_claims_other_id"),
+    (9.2, "netem_config_burst"), (9.5, "distrust_burst"), (9.8, "plan_claims_other_id"), (10.1, "markers_plausible"),
 ]
+SLOT = 5 * TICK  # the radio's slot at 20 Hz (formation.replan_hz): done markers mark slots
+TOLERANCE = 100 * 1_000_000  # guard.stamp_tolerance_ms: a marker further ahead is refused (marker_ahead)
 FLOOD_AT_S = 11.0
 FLOOD_KEYS = ["clock", "state/2", "cmd/3", "plan/4", "rx/2/plan/1", "ack/netem", "netem/config", "event/x"]
 
@@ -217,6 +219,20 @@ class Hostile:
                     forged = Plan(id=3, seq=seq, t_ns=max(t, p3.t_ns), role="follower", t0_ns=p3.t0_ns,
                                   durations=p3.durations, coeffs=c, session=p3.session)
                     self.put(case, "rx/2/plan/3", forged.to_bytes())
+        elif case == "markers_plausible":
+            # Forged lockstep markers that no check can tell from real ones (no session, the plain profile):
+            # every robot's slot marker and netem's ack, just within the tolerance ahead of the clock, for
+            # 0.3 s of wall time. They let netem and the followers go on before the real plans came; the flight
+            # must not mind (docs/security.md).
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                now = self.sniff.t_ns()
+                slot = (now + TOLERANCE - TICK) // SLOT * SLOT
+                for j in (1, 2, 3, 4):
+                    self.put(case, f"done/{j}", Clock(t_ns=slot, tick=slot // TICK).to_bytes())
+                tick = (now + TOLERANCE - TICK) // TICK * TICK
+                self.put(case, "ack/netem", Clock(t_ns=tick, tick=tick // TICK).to_bytes())
+                time.sleep(0.005)
         elif case == "plan_claims_other_id":
             with self.sniff.lock:
                 lead = self.sniff.plans.get(1)

@@ -286,14 +286,24 @@ def test_a_hostile_publisher_does_not_take_the_fleet_down(children, tmp_path):
     scen = load_scenario(FORMATION, list(HOSTILE_SETS))
     run = load_run(out)
 
-    # --- the flight, from the truth: nothing falls, no contact, the shape holds within 3 cm RMS
+    # --- the flight, from the truth: nothing falls, no contact, the shape holds as in a clean flight. Measured
+    # 0.12-0.15 cm RMS per pair (stop 20, twice), the clean default flight's figures to the hundredth; 2x, since
+    # which forged markers are taken depends on timing (was 3 cm: it could not have caught the attack mattering).
     rms = _flight_ok(run, scen, scen.leader.start_s + 2.0, scen.track_end_s)
     print("hostile run: shape RMS (cm)", {k: round(v * 100, 2) for k, v in rms.items()}, file=sys.stderr)
-    assert max(rms.values()) < 0.03, rms
+    assert max(rms.values()) < 0.003, rms
     assert summ["complete"] is True and not summ["collisions"], summ.get("reason")
     contacts = [e for e in run.events if e["kind"] == "ground_contact"
                 and scen.leader.start_s * _NS <= e["t_ns"] <= scen.track_end_s * _NS]
     assert not contacts, contacts
+
+    # --- forged lockstep markers within the tolerance (docs/security.md): taken, as no check can tell them from real
+    # ones, and the flight above did not mind. netem is the one that takes done/<i> here (followers wait for its ack).
+    forged = rep["cases"]["markers_plausible"]
+    netem_rej = _final(run, "netem_end", "netem")["rejected"]
+    ahead = sum(netem_rej.get(f"formflight/formation/done/{j}", 0) for j in scen.robot_ids) - 1  # ack_far's done/3
+    print(f"hostile run: forged markers {forged}; netem refused {ahead} of the done markers as ahead", file=sys.stderr)
+    assert min(forged.values()) >= 20 and ahead < sum(forged[f"done/{j}"] for j in scen.robot_ids) / 2, (forged, ahead)
 
     # --- fake events on event/x count for nothing
     assert summ["real_time_factor"] < 50 and "collision" not in summ["events"]
