@@ -46,6 +46,7 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     assert len(ends) == n and all(e["details"]["ticks"] == int(scen.duration_ns // 10_000_000) + 1 for e in ends)
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
+    assert 0 < rec["cpu_s"] < rec["wall_s"] * os.cpu_count()  # its CPU, every thread (figures: bench scale)
     # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
     # follower's busiest second exceeds the paper's 57.6 kbps radio (54.3 measured at N = 16), nor the leader's
     # mean over the track (56.2); the leader's busiest second on this fast 5 s course is over it (74.3 kbps:

@@ -466,6 +466,8 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
         "recorder_msg_per_wall_s": (rec["written"] / wall) if wall and rec.get("written") else None,
         "recorder_msg_per_fleet_s": (rec["written"] / fleet) if fleet and rec.get("written") else None,
         "recorder_queue_peak_items": rec.get("queue_peak_items"),
+        # from its ready token to its end (the wait for the fleet's start-up included: little CPU)
+        "recorder_cpu_per_fleet_s": (rec["cpu_s"] / fleet) if fleet and rec.get("cpu_s") is not None else None,
         "netem_links": nt.get("links"),
         "netem_deliveries_per_fleet_s": nt.get("deliveries_per_fleet_s"),
         "netem_deliveries_per_wall_s": (nt["delivered"] / wall) if wall and nt.get("delivered") else None,

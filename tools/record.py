@@ -270,7 +270,7 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                 events = EventSink(session, Keys(config.fleet), "recorder", log)
                 sub = session.declare_subscriber(Keys(config.fleet).all, _on_sample)
                 token = declare_alive(session, config.fleet, "recorder")
-                t_start = time.monotonic()
+                t_start, cpu_start = time.monotonic(), time.process_time()
                 try:
                     # A writer that died (disk full, ...) ends the run rather than queueing forever.
                     while not stop.wait(0.1) and thread.is_alive():
@@ -284,7 +284,8 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                                     dropped_total=q.total_dropped, queue_peak_bytes=q.peak_bytes,
                                     queue_max_bytes=q.max_bytes, queue_peak_items=q.peak_items,
                                     queue_max_items=q.max_items, wall_s=time.monotonic() - t_start,
-                                    messages_per_s=sink.count / max(1e-9, time.monotonic() - t_start))
+                                    messages_per_s=sink.count / max(1e-9, time.monotonic() - t_start),
+                                    cpu_s=time.process_time() - cpu_start)  # recording (start-up apart), every thread
                         time.sleep(0.2)  # let it come back through the subscriber
                 finally:
                     token.undeclare()

@@ -104,7 +104,7 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
         elif ev.get("kind") == "recorder_end" and ev.get("source") == "recorder":
             d = ev.get("details", {})
             out["recorder"] = {k: d.get(k) for k in ("written", "dropped_total", "queue_peak_items", "queue_peak_bytes",
-                                                     "queue_max_items", "messages_per_s", "wall_s")}
+                                                     "queue_max_items", "messages_per_s", "wall_s", "cpu_s")}
     for ev in run.events:
         if ev.get("kind") == "netem_end":
             links = ev.get("details", {}).get("links", [])
