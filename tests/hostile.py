@@ -26,6 +26,7 @@ import zenoh
 from formflight.shell.transport import Endpoints, open_session
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock, Command, Event, Plan, State
+from formflight.wire.scenario import load_scenario
 
 TICK = 10_000_000
 _S = 1_000_000_000
@@ -37,8 +38,9 @@ SCHEDULE = [
     (8.0, "clock_ahead_4_9s"), (8.3, "ack_far"), (8.6, "huge_events"), (8.9, "fake_events"),
     (9.2, "netem_config_burst"), (9.5, "distrust_burst"), (9.8, "plan_claims_other_id"), (10.1, "markers_plausible"),
 ]
-SLOT = 5 * TICK  # the radio's slot at 20 Hz (formation.replan_hz): done markers mark slots
-TOLERANCE = 100 * 1_000_000  # guard.stamp_tolerance_ms: a marker further ahead is refused (marker_ahead)
+_FLOWN = load_scenario("formation")  # the fleet it attacks (tests/test_hostile.py changes nothing of these)
+SLOT = _FLOWN.plan_slot_ns  # done markers mark the radio's slots
+TOLERANCE = int(_FLOWN.guard.stamp_tolerance_ms * 1e6)  # a marker further ahead is refused (marker_ahead)
 FLOOD_AT_S = 11.0
 FLOOD_KEYS = ["clock", "state/2", "cmd/3", "plan/4", "rx/2/plan/1", "ack/netem", "netem/config", "event/x"]
 

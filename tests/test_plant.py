@@ -118,13 +118,17 @@ def test_the_command_link_delivers_the_commands_decoded_on_arrival():
     longer kept (more than _CMD_KEEP sent since) is read back from its payload, equal to it."""
     from formflight.wire.messages import Command
 
+    def command(k: int) -> tuple[bytes, Command]:
+        """Robot 1's k-th command (10 ms apart) as it arrives, and as the world decodes it."""
+        b = Command(id=1, seq=k + 1, t_ns=k * 10_000_000, mode="attitude", thrust=4.9 + 1e-3 * k,
+                    q_d=(1.0, 0.0, 0.0, 0.0), w_d=(0.0, 0.0, 0.01 * k), f=(0.0,) * 4).to_bytes()
+        return b, Command.from_bytes(b)
+
     links = VehicleLinks.from_scenario(load_scenario("single", ['world.preset="lab"']), [1])
     sent, got = {}, []
     for k in range(400):
         t = k * 10_000_000
-        b = Command(id=1, seq=k + 1, t_ns=t, mode="attitude", thrust=4.9 + 1e-3 * k, q_d=(1.0, 0.0, 0.0, 0.0),
-                    w_d=(0.0, 0.0, 0.01 * k), f=(0.0,) * 4).to_bytes()
-        msg = Command.from_bytes(b)
+        b, msg = command(k)
         sent[msg.seq] = msg
         links.send_command(t, 1, b, msg)
         for ms in range(10):
@@ -140,10 +144,8 @@ def test_the_command_link_delivers_the_commands_decoded_on_arrival():
                                                                "netem.vehicle.cmd.success_prob=1.0"]), [1])
     kept = {}
     for k in range(60):
-        b = Command(id=1, seq=k + 1, t_ns=k * 10_000_000, mode="attitude", thrust=5.0, q_d=(1.0, 0.0, 0.0, 0.0),
-                    w_d=(0.0, 0.0, 0.001 * k), f=(0.0,) * 4).to_bytes()
-        kept[k + 1] = (b, Command.from_bytes(b))
-        slow.send_command(k * 10_000_000, 1, b, kept[k + 1][1])
+        kept[k + 1] = command(k)
+        slow.send_command(k * 10_000_000, 1, *kept[k + 1])
     late = slow.commands_due(600_000_000)
     assert [m.seq for m in late] == list(range(1, 12))  # sent at 0-100 ms
     assert all(m is not kept[m.seq][1] and m.to_bytes() == kept[m.seq][0] for m in late)
