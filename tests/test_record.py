@@ -28,6 +28,7 @@ from formflight.shell.transport import (
     zenoh_config,
 )
 from formflight.tools.mcaplog import channel_counts, iter_messages, load_msgpack, time_span, topic_matches
+from formflight.tools.mcapwrite import RecordingWriter
 from formflight.tools.record import RecorderConfig, _flush_chunk, _t_ns_of, main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -332,7 +333,7 @@ def _write_flushed(path: Path, n: int, every: int) -> list[int]:
     """n messages on two topics, _flush_chunk after every `every`; returns file size after each flush."""
     ends = []
     with open(path, "wb") as f:
-        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w = RecordingWriter(f, chunk_size=1 << 20)
         w.start()
         ch = [w.register_channel(f"formflight/f/k/{j}", "msgpack", 0) for j in range(2)]
         for i in range(n):
@@ -346,7 +347,7 @@ def _write_flushed(path: Path, n: int, every: int) -> list[int]:
 def test_flush_chunk_makes_unfinished_file_readable(tmp_path):
     path = tmp_path / "open.mcap"
     with open(path, "wb") as f:
-        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w = RecordingWriter(f, chunk_size=1 << 20)
         w.start()
         ch = w.register_channel("formflight/f/a", "msgpack", 0)
         for i in range(7):
@@ -382,10 +383,68 @@ def test_truncated_file_reads_the_flushed_prefix(tmp_path_factory, n, every, cut
     assert [t for _k, t, _d in glob] == [1000 + i for i in range(k) if i % 2 == 1]
 
 
+_OPS = st.lists(st.one_of(
+    st.tuples(st.just("channel"), st.integers(0, 5)),
+    st.tuples(st.just("message"), st.integers(0, 40), st.integers(0, 2**40), st.binary(max_size=300)),
+    st.just(("flush",))), max_size=120)
+
+
+@settings(max_examples=60, deadline=None)
+@given(ops=_OPS, chunk_size=st.sampled_from([1, 64, 700, 1 << 20]))
+def test_the_recorders_writer_writes_the_mcap_libraries_bytes(tmp_path_factory, ops, chunk_size):
+    """RecordingWriter against mcap.writer.Writer: channels, messages (log times in any order, empty
+    payloads), flushes and the summary, at chunk sizes that close a chunk after every record or never."""
+    d = tmp_path_factory.mktemp("same")
+    outs = []
+    for make in (lambda f: Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD),
+                 lambda f: RecordingWriter(f, chunk_size=chunk_size)):
+        path = d / f"{len(outs)}.mcap"
+        with open(path, "wb") as f:
+            w = make(f)
+            w.start(profile="", library="formflight-recorder")
+            channels: list[int] = []
+            for seq, op in enumerate(ops):
+                if op[0] == "channel":
+                    channels.append(w.register_channel(f"formflight/f/k/{op[1]}", "msgpack", 0))
+                elif op[0] == "message" and channels:
+                    w.add_message(channel_id=channels[op[1] % len(channels)], log_time=op[2], data=op[3],
+                                  publish_time=op[2] // 3, sequence=seq)
+                elif op[0] == "flush":
+                    w.flush()
+            w.finish()
+        outs.append(path.read_bytes())
+    assert outs[0] == outs[1]
+
+
+def test_the_recorders_writer_writes_a_flights_messages_as_mcap_does(tmp_path, watched):
+    """The recorder's own traffic (every message of the formation flight the viewing tests watch) through
+    both writers at the recorder's chunk size: the same file, byte for byte."""
+    messages = list(iter_messages(watched["out"] / "run.mcap"))
+    assert len(messages) > 10_000
+    outs = []
+    for make in (lambda f: Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD),
+                 lambda f: RecordingWriter(f, chunk_size=1 << 20)):
+        path = tmp_path / f"{len(outs)}.mcap"
+        with open(path, "wb") as f:
+            w = make(f)
+            w.start(profile="", library="formflight-recorder")
+            ids: dict[str, int] = {}
+            for i, (topic, t, data) in enumerate(messages):
+                if topic not in ids:
+                    ids[topic] = w.register_channel(topic, "msgpack", 0)
+                w.add_message(channel_id=ids[topic], log_time=t, data=data, publish_time=t + 7, sequence=i)
+                if i % 5000 == 4999:
+                    w.flush()
+            w.finish()
+        outs.append(path.read_bytes())
+    assert outs[0] == outs[1]
+    assert sum(channel_counts(tmp_path / "1.mcap").values()) == len(messages)
+
+
 def test_iter_messages_log_time_order_and_filters(tmp_path):
     path = tmp_path / "o.mcap"
     with open(path, "wb") as f:
-        w = Writer(f, chunk_size=64, compression=CompressionType.ZSTD)
+        w = RecordingWriter(f, chunk_size=64)
         w.start()
         a = w.register_channel("formflight/f/truth/1", "msgpack", 0)
         b = w.register_channel("formflight/f/truth/1/x", "msgpack", 0)

@@ -22,7 +22,6 @@ it, and the process exits 1.
 from __future__ import annotations
 
 import argparse
-import collections
 import errno
 import logging
 import os
@@ -35,7 +34,6 @@ from pathlib import Path
 from typing import IO
 
 import msgpack
-from mcap.writer import CompressionType, Writer
 
 from formflight.shell.guard import BoundedCounter
 from formflight.shell.runtime import (
@@ -49,6 +47,7 @@ from formflight.shell.runtime import (
     share_the_gil,
 )
 from formflight.shell.transport import Endpoints, declare_alive, open_session
+from formflight.tools.mcapwrite import RecordingWriter
 from formflight.wire.keys import Keys
 from formflight.wire.messages import MAP_MARKERS, max_payload
 
@@ -56,6 +55,8 @@ __all__ = ["RecorderConfig", "cli", "main"]
 
 _MESSAGE_ENCODING = "msgpack"
 _U64_MAX = 2**64 - 1
+_POLL_S = 0.02  # the writer's longest sleep when the queue was nearly empty
+_BATCH_ENOUGH = 256  # a take this large means the writer is behind: take again at once
 
 
 @dataclass(frozen=True)
@@ -80,48 +81,50 @@ class RecorderConfig:
 class _BoundedQueue:
     """The callback → writer queue, bounded in bytes and items; what does not fit is counted, never
     waited for. ``dropped[reason]`` counts per key (``oversize``: beyond the key's payload limit;
-    ``queue_full``: the writer is behind)."""
+    ``queue_full``: the writer is behind). The writer takes everything queued at once (``take_all``)
+    and polls: a wake-up per message cost more than writing it."""
 
     def __init__(self, max_bytes: int, max_items: int) -> None:
         self.max_bytes, self.max_items = int(max_bytes), int(max_items)
-        self._items: collections.deque[tuple[str, bytes, int]] = collections.deque()
+        self._items: list[tuple[str, bytes, int]] = []
         self._bytes = 0
         self.peak_bytes = 0
         self.peak_items = 0
         self.dropped: dict[str, BoundedCounter] = {"oversize": BoundedCounter(64), "queue_full": BoundedCounter(64)}
-        self._cv = threading.Condition()
+        self._lock = threading.Lock()
 
     def drop(self, reason: str, key: str) -> None:
-        with self._cv:
+        with self._lock:
             self.dropped[reason].add(key)
 
     def put(self, key: str, payload: bytes, recv_ns: int) -> bool:
-        with self._cv:
-            if len(self._items) >= self.max_items or self._bytes + len(payload) > self.max_bytes:
+        with self._lock:
+            n = len(self._items)
+            size = self._bytes + len(payload)
+            if n >= self.max_items or size > self.max_bytes:
                 self.dropped["queue_full"].add(key)
                 return False
             self._items.append((key, payload, recv_ns))
-            self._bytes += len(payload)
-            self.peak_bytes = max(self.peak_bytes, self._bytes)
-            self.peak_items = max(self.peak_items, len(self._items))
-            self._cv.notify()
+            self._bytes = size
+            if size > self.peak_bytes:
+                self.peak_bytes = size
+            if n >= self.peak_items:
+                self.peak_items = n + 1
             return True
 
-    def get(self, timeout: float) -> tuple[str, bytes, int] | None:
-        with self._cv:
-            if not self._items and not self._cv.wait_for(lambda: bool(self._items), timeout=timeout):
-                return None
-            item = self._items.popleft()
-            self._bytes -= len(item[1])
-            return item
+    def take_all(self) -> list[tuple[str, bytes, int]]:
+        """Everything queued, oldest first; the queue is empty after."""
+        with self._lock:
+            items, self._items, self._bytes = self._items, [], 0
+            return items
 
     def report(self) -> dict[str, dict[str, int]]:
-        with self._cv:
+        with self._lock:
             return {r: dict(c) for r, c in self.dropped.items() if c}
 
     @property
     def total_dropped(self) -> int:
-        with self._cv:
+        with self._lock:
             return sum(sum(c.values()) for c in self.dropped.values())
 
 
@@ -142,18 +145,9 @@ def _t_ns_of(payload: bytes) -> int | None:
     return None
 
 
-def _flush_chunk(writer: Writer, stream: IO[bytes], fsync: bool) -> None:
-    """Close the open chunk and push it to disk.
-
-    ``Writer.flush()`` (public since mcap 1.2) finalises the current chunk with its message
-    indexes and writes it out; older versions only had the private ``_Writer__finalize_chunk``.
-    """
-    flush = getattr(writer, "flush", None)
-    if flush is not None:
-        flush()
-    else:  # pragma: no cover - mcap < 1.2
-        writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
-    stream.flush()
+def _flush_chunk(writer: RecordingWriter, stream: IO[bytes], fsync: bool) -> None:
+    """Close the open chunk (with its message indexes), push it to the OS, and to the disk with ``fsync``."""
+    writer.flush()
     if fsync:
         os.fsync(stream.fileno())
 
@@ -163,7 +157,7 @@ class _McapSink:
 
     def __init__(self, stream: IO[bytes], chunk_size: int) -> None:
         self.stream = stream
-        self.writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer = RecordingWriter(stream, chunk_size=chunk_size)
         self.writer.start(profile="", library="formflight-recorder")
         self.channels: dict[str, int] = {}
         self.sequence: dict[int, int] = {}
@@ -208,18 +202,17 @@ def _write_until_stopped(
 ) -> None:
     next_flush = time.monotonic() + flush_interval_s
     while True:
-        timeout = max(0.0, next_flush - time.monotonic())
-        item = q.get(timeout=min(timeout, 0.05))
-        if item is not None:
+        stopping = stop.is_set()  # read before the last take: whatever was queued before it is written
+        batch = q.take_all()
+        for item in batch:
             sink.write(*item)
         if time.monotonic() >= next_flush:
             _flush_chunk(sink.writer, sink.stream, fsync)
             next_flush = time.monotonic() + flush_interval_s
-        if stop.is_set() and item is None:
-            # Drain whatever the subscriber queued before it was undeclared.
-            while (item := q.get(timeout=0)) is not None:
-                sink.write(*item)
+        if stopping:
             return
+        if len(batch) < _BATCH_ENOUGH:
+            stop.wait(min(_POLL_S, max(0.0, next_flush - time.monotonic())))
 
 
 def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
