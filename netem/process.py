@@ -241,6 +241,7 @@ class _Netem:
         self.epoch_ns: int | None = None
         self.next_stats_ns = self.stats_ns
         self.ended = False
+        self.cpu0_s: float | None = None  # process CPU at the ready token (netem_end.cpu_s)
         self.stop = threading.Event()
 
     # ------------------------------------------------------------------ inputs
@@ -380,7 +381,9 @@ class _Netem:
     def _end(self, t_ns: int) -> None:
         if not self.ended:
             self.ended = True
-            self.events.emit(t_ns, "netem_end", **self._details(t_ns))
+            # Its CPU, every thread, from its ready token on (issue 11: netem at scale; bench scale).
+            cpu_s = time.process_time() - self.cpu0_s if self.cpu0_s is not None else None
+            self.events.emit(t_ns, "netem_end", **self._details(t_ns), cpu_s=cpu_s)
 
     # ------------------------------------------------------------------ lockstep
     def _barrier(self, clock: Clock) -> None:
@@ -421,6 +424,7 @@ class _Netem:
     # ------------------------------------------------------------------ loops
     def run(self) -> int:
         self.token = declare_alive(self.session, self.s.fleet.name, "netem")
+        self.cpu0_s = time.process_time()
         self.log.info("netem ready: %d robots, %s, seed %d, default link %s", len(self.ids), self.s.fleet.clock,
                       self.s.fleet.seed, self.model.config.default)
         while not self.stop.is_set():

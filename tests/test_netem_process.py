@@ -6,6 +6,7 @@ a run-time change of ρ)."""
 from __future__ import annotations
 
 import math
+import os
 import queue
 import re
 import signal
@@ -311,13 +312,17 @@ def test_two_runs_with_the_same_seed_deliver_the_same_plans_at_the_same_ticks(ch
 
 @pytest.mark.timeout(240)
 def test_formation_at_rho_04_delivers_04_per_link_and_keeps_its_shape(children, tmp_path):
+    wall0 = time.monotonic()
     out, proc = _launch(children, tmp_path, "r", ["netem.success_prob=0.4", "leader.duration_s=6",
                                                   "fleet.duration_s=10"])
     _wait_run(proc, tmp_path, "r")
+    wall_s = time.monotonic() - wall0
     scen = load_scenario(FORMATION, ["netem.success_prob=0.4", "leader.duration_s=6", "fleet.duration_s=10"])
     mcap = out / "run.mcap"
     sent, got = _link_counts(mcap, scen.duration_ns)
     end = _netem_events(mcap, "netem_end")[0]["details"]
+    # its CPU (every thread, from its ready token on): some, and no more than its life on every core
+    assert 0 < end["cpu_s"] < wall_s * os.cpu_count(), (end["cpu_s"], wall_s)
     links = {(d["src"], d["dst"]): d for d in end["links"]}
     ids = scen.robot_ids
     dests = scen.plan_destinations()

@@ -471,6 +471,7 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
         "netem_links": nt.get("links"),
         "netem_deliveries_per_fleet_s": nt.get("deliveries_per_fleet_s"),
         "netem_deliveries_per_wall_s": (nt["delivered"] / wall) if wall and nt.get("delivered") else None,
+        "netem_cpu_per_fleet_s": (nt["cpu_s"] / fleet) if fleet and nt.get("cpu_s") is not None else None,
         "startup_s": summ.get("startup_s"),
         "agent_startup_s_max": (summ.get("agent_startup_s") or {}).get("max"),
         "rss_per_agent_mb": (summ.get("rss_per_agent_mb") or {}).get("median"),
@@ -576,7 +577,8 @@ def scale_main(argv: Sequence[str]) -> int:
             print(f"N={n:<3} RTF {_f(r['real_time_factor'])}  CPU/follower {_f(r['cpu_per_follower_per_fleet_s'])} "
                   f"core-s per fleet s (main {_f(r['main_thread_cpu_per_follower_per_fleet_s'])})  world "
                   f"{_f(r['world_step_us_per_vehicle'])} µs/step/vehicle  recorder {_f(r['recorder_msg_per_wall_s'])} "
-                  f"msg/s, {r['recorder_dropped']} dropped  netem {_f(r['netem_deliveries_per_wall_s'])} deliveries/s  "
+                  f"msg/s, {r['recorder_dropped']} dropped  netem {_f(r['netem_deliveries_per_wall_s'])} deliveries/s "
+                  f"({_f(r['netem_cpu_per_fleet_s'])} core-s per fleet s)  "
                   f"startup {_f(r['startup_s'])} s  RSS/agent {_f(r['rss_per_agent_mb'])} MB  radio peak "
                   f"{_f(r['radio_kbps_peak_1s_follower_max'])} / {_f(r['radio_kbps_peak_1s_leader'])} kbps  "
                   f"QP p99 {_f(r['qp_p99_us_max'])} µs wall, {_f(r['qp_cpu_p99_us_max'])} CPU  "

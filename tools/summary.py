@@ -115,7 +115,8 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                 "delay_mean_ms": lk.get("delay_mean_ms")} for lk in links}
             tot = ev.get("details", {}).get("totals", {})
             out["netem_totals"] = {"links": len(links), "sent": tot.get("sent"), "delivered": tot.get("delivered"),
-                                   "deliveries_per_fleet_s": (tot.get("delivered") or 0) / scen.duration_s}
+                                   "deliveries_per_fleet_s": (tot.get("delivered") or 0) / scen.duration_s,
+                                   "cpu_s": ev.get("details", {}).get("cpu_s")}
     out["events"] = {k: n for k, n in _count_kinds(run.events).items()}
     out["untrusted_events"] = dict(run.untrusted_events)
     out["collisions"] = [ev.get("details", {}).get("robots") for ev in run.events if ev.get("kind") == "collision"]
