@@ -2,8 +2,8 @@
 
 The recorder writes one kind of file: schemaless channels, zstd chunks, message indexes, a summary with
 channels, statistics and chunk indexes. ``mcap``'s writer builds a dataclass and makes a dozen Python calls
-for every message; at 16 robots that was most of the recorder's writer thread (23 µs a message, ~5 700
-messages a fleet second). Here a message is one ``struct.pack`` and two list appends into the open chunk,
+for every message (6.5 µs a message on a 16-robot flight's ~5 700 messages a fleet second; 2.5 µs here,
+docs/performance.md stop 21). Here a message is one ``struct.pack`` and two list appends into the open chunk,
 and a chunk's message indexes are packed in one call each. Everything written once per chunk or once per
 file (header, channels, chunk, chunk index, statistics, summary, footer) is still written by ``mcap``'s own
 record classes, so the layout is the library's: tests/test_record.py checks that the two writers give the
@@ -140,7 +140,7 @@ class RecordingWriter:
     def _finish_chunk(self) -> None:
         if self._chunk_messages == 0:
             return
-        raw = bytes(self._chunk)
+        raw = self._chunk  # compressed and checksummed as it is (no copy); a new one is started below
         compressed = zstandard.compress(raw)
         start, end = self._chunk_start, self._chunk_end
         if self._message_count == 0:

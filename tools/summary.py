@@ -107,16 +107,17 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                                                      "queue_max_items", "messages_per_s", "wall_s", "cpu_s")}
     for ev in run.events:
         if ev.get("kind") == "netem_end":
-            links = ev.get("details", {}).get("links", [])
+            d = ev.get("details", {})
+            links = d.get("links", [])
             out["netem"] = {f"{lk['src']}->{lk['dst']}": {
                 "sent": lk["sent"], "delivered": lk["delivered"],
                 "delivered_ratio": lk["delivered"] / lk["sent"] if lk["sent"] else None,
                 "dropped": {k[8:]: v for k, v in lk.items() if k.startswith("dropped_")},
                 "delay_mean_ms": lk.get("delay_mean_ms")} for lk in links}
-            tot = ev.get("details", {}).get("totals", {})
+            tot = d.get("totals", {})
             out["netem_totals"] = {"links": len(links), "sent": tot.get("sent"), "delivered": tot.get("delivered"),
                                    "deliveries_per_fleet_s": (tot.get("delivered") or 0) / scen.duration_s,
-                                   "cpu_s": ev.get("details", {}).get("cpu_s")}
+                                   "cpu_s": d.get("cpu_s")}
     out["events"] = {k: n for k, n in _count_kinds(run.events).items()}
     out["untrusted_events"] = dict(run.untrusted_events)
     out["collisions"] = [ev.get("details", {}).get("robots") for ev in run.events if ev.get("kind") == "collision"]
