@@ -358,7 +358,7 @@ class _Agent:
                          **self.core.end_figures(),
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
-        time.sleep(0.2)
+        self.events.confirm_recorded()  # the shutdown handshake: agent_end is in the record before we go
         return 0
 
 

@@ -433,7 +433,7 @@ class _Netem:
             else:
                 self._realtime_step()
         self._end(self.now_ns)
-        time.sleep(0.2)  # let the last event leave before the session closes
+        self.events.confirm_recorded()  # the shutdown handshake: netem_end is in the record before we go
         return 0
 
     def _lockstep_step(self) -> None:

@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import MAP_MARKERS, MESSAGE_TYPES, Event, WireError, max_payload, precheck
+from formflight.wire.messages import MAP_MARKERS, MESSAGE_TYPES, Event, Recorded, WireError, max_payload, precheck
 
 __all__ = [
+    "CONFIRM_TIMEOUT_S",
     "MATH_THREADS_ENV",
     "add_process_args",
     "add_transport_args",
@@ -178,22 +179,78 @@ class Inbox:
         return len(self._items)
 
 
+# How long a process waits at its end for the recorder to confirm its events (EventSink.confirm_recorded).
+CONFIRM_TIMEOUT_S = 5.0
+_CONFIRM_RETRY_S = 0.02
+
+
 class EventSink:
-    """Publishes ``event/<source>`` messages and mirrors them to the log."""
+    """Publishes ``event/<source>`` messages and mirrors them to the log; ``emitted`` counts them."""
 
     def __init__(self, session: Any, keys: Keys, source: str, log: logging.Logger) -> None:
         self._pub = None
+        self._session, self._keys = session, keys
         if session is not None:
             import zenoh
 
             self._pub = session.declare_publisher(keys.event(source), congestion_control=zenoh.CongestionControl.BLOCK)
         self.source, self.log = source, log
+        self.emitted = 0
+        self._lock = threading.Lock()  # events come from the main thread and Zenoh's (Rejects)
 
     def emit(self, t_ns: int, kind: str, **details: Any) -> None:
         text = repr(details)
         self.log.info("event %s %s", kind, text if len(text) <= 300 else text[:300] + " ...")
         if self._pub is not None:
             self._pub.put(Event(t_ns=t_ns, kind=kind, source=self.source, details=details).to_bytes())
+            with self._lock:
+                self.emitted += 1
+
+    def confirm_recorded(self, timeout_s: float = CONFIRM_TIMEOUT_S) -> str:
+        """The shutdown handshake: wait until the recorder has taken in every event this sink put.
+
+        A process's last puts can still be queued in its session when it closes it, and are then lost
+        (measured: a router stalled past a process's end loses all of them; docs/decisions.md). So before
+        closing, a process asks the recorder's queryable ``recorded/event/<source>`` (a
+        :class:`formflight.wire.messages.Recorded`) until its count reaches ``emitted``, for at most
+        ``timeout_s``. Returns ``"confirmed"``; ``"no recorder"`` when nobody answers at once (nothing
+        records this fleet: nothing to wait for); ``"not counted"`` when the recorder's table of keys
+        is full; ``"timed out"`` (logged as a warning: the record may miss this process's last events).
+        """
+        if self._session is None or not self.emitted:
+            return "confirmed"
+        key = self._keys.recorded(self._keys.event(self.source))
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        heard = 0
+        while (left := deadline - time.monotonic()) > 0:
+            answered = False
+            for reply in self._session.get(key, timeout=left):
+                ok = reply.ok
+                if ok is None:
+                    continue
+                data = ok.payload.to_bytes()
+                if precheck(Recorded.KIND, data) is not None:
+                    continue  # not an answer (too large, not a map): nothing to believe
+                try:
+                    rec = Recorded.from_bytes(data)
+                except WireError:
+                    continue
+                answered = True
+                if rec.received < 0:
+                    self.log.info("the recorder does not count %s (its key table is full)", key)
+                    return "not counted"
+                heard = max(heard, rec.received)
+            if heard >= self.emitted:
+                self.log.info("the recorder has all %d events (confirmed in %.0f ms)", self.emitted,
+                              (time.monotonic() - t0) * 1e3)
+                return "confirmed"
+            if not answered and time.monotonic() < deadline - _CONFIRM_RETRY_S:
+                return "no recorder"  # answered at once with nothing: no queryable anywhere
+            time.sleep(_CONFIRM_RETRY_S)
+        self.log.warning("the recorder has %d of this process's %d events after %.1f s: the record may "
+                         "miss the last ones", heard, self.emitted, timeout_s)
+        return "timed out"
 
 
 class Rejects:

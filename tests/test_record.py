@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from formflight.shell.runtime import EventSink
 from formflight.shell.transport import (
     Endpoints,
     declare_alive,
@@ -30,6 +32,8 @@ from formflight.shell.transport import (
 from formflight.tools.mcaplog import channel_counts, iter_messages, load_msgpack, time_span, topic_matches
 from formflight.tools.mcapwrite import RecordingWriter
 from formflight.tools.record import RecorderConfig, _flush_chunk, _t_ns_of, main
+from formflight.wire.keys import Keys
+from formflight.wire.messages import Recorded
 
 REPO = Path(__file__).resolve().parents[1]
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -52,9 +56,11 @@ def procs():
                 pass
 
 
-def _start_recorder(procs, fleet: str, out: Path, port: int) -> subprocess.Popen:
+def _start_recorder(procs, fleet: str, out: Path, port: int, client: bool = False) -> subprocess.Popen:
+    """The recorder process listening on ``port`` as a peer, or (``client``) a client of a router there."""
+    where = ["--mode", "client", "--connect"] if client else ["--listen"]
     cmd = [sys.executable, "-m", "formflight.tools.record", "--fleet", fleet, "--out", str(out),
-           "--listen", loopback_endpoint(port)]
+           *where, loopback_endpoint(port)]
     p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     procs.append(p)
     return p
@@ -324,6 +330,94 @@ def test_t_ns_of():
     assert _t_ns_of(msgpack.packb([1, 2])) is None
     assert _t_ns_of(b"\xc1") is None
     assert _t_ns_of(b"") is None
+
+
+# ---------------------------------------------------------------- the shutdown handshake
+
+
+def _start_router(procs, port: int) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "formflight.tools.router", "--listen", loopback_endpoint(port)],
+                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs.append(p)
+    assert "router listening" in p.stdout.readline()  # its readiness line
+    return p
+
+
+def _client(port: int) -> Endpoints:
+    return Endpoints(mode="client", connect=(loopback_endpoint(port),))
+
+
+@pytest.mark.timeout(90)
+def test_the_shutdown_handshake_keeps_the_events_a_stalled_router_still_holds(tmp_path, procs):
+    """A router stalled past a process's end (SIGSTOP: a CPU-starved hub at 64 robots) lost every event
+    the process had put when it closed its session 0.2 s later (measured: 0 of 200 recorded). With the
+    handshake the process waits until the recorder has them all, then closes: all 200 are in the file."""
+    fleet, port = "t-hs", free_tcp_port()
+    out = tmp_path / "run.mcap"
+    router = _start_router(procs, port)
+    rec = _start_recorder(procs, fleet, out, port, client=True)
+    n, stall_s = 200, 2.0
+    log = logging.getLogger("t-hs")
+    with open_session(_client(port)) as s:
+        wait_alive(s, fleet, ["recorder"], 30)
+        events = EventSink(s, Keys(fleet), "agent/7", log)
+        router.send_signal(signal.SIGSTOP)
+        resume = threading.Timer(stall_s, router.send_signal, (signal.SIGCONT,))
+        resume.start()
+        try:
+            for i in range(n):
+                events.emit(i, "burst", i=i, blob=list(range(2000)))
+            t0 = time.monotonic()
+            assert events.confirm_recorded(timeout_s=30.0) == "confirmed"
+            waited = time.monotonic() - t0
+        finally:
+            resume.join()
+            router.send_signal(signal.SIGCONT)
+    assert waited > 0.5 * stall_s  # it waited for the router, not for nothing
+    rec.send_signal(signal.SIGTERM)
+    assert rec.wait(timeout=20) == 0, rec.stderr.read().decode()
+    got = load_msgpack(out, Keys(fleet).event("agent/7"))
+    assert [d["details"]["i"] for _k, _t, d in got] == list(range(n))
+
+
+@pytest.mark.timeout(60)
+def test_the_shutdown_handshake_answers_counts_and_bounds_its_wait(tmp_path, procs):
+    """The recorder answers ``recorded/<key>`` with what it has taken in; a process with no recorder to
+    ask goes at once; one whose recorder stopped answering waits ``timeout_s`` and says so."""
+    fleet, port = "t-hs2", free_tcp_port()
+    keys = Keys(fleet)
+    log = logging.getLogger("t-hs2")
+    with open_session(Endpoints(listen=(loopback_endpoint(port),))) as s:
+        alone = EventSink(s, keys, "world", log)
+        alone.emit(0, "run_end")
+        t0 = time.monotonic()
+        assert alone.confirm_recorded(timeout_s=10.0) == "no recorder"
+        assert time.monotonic() - t0 < 2.0
+    rec = _start_recorder(procs, fleet, tmp_path / "run.mcap", port)
+    with open_session(Endpoints(connect=(loopback_endpoint(port),))) as s:
+        wait_alive(s, fleet, ["recorder"], 30)
+        for i in range(5):
+            s.put(keys.truth(3), msgpack.packb({"t_ns": i}))
+        s.put(keys.truth(3), b"x" * 5000)  # beyond truth's payload limit: refused, still counted
+
+        def count(key: str) -> list[Recorded]:
+            return [Recorded.from_bytes(r.ok.payload.to_bytes()) for r in s.get(keys.recorded(key), timeout=5.0)
+                    if r.ok is not None]
+
+        assert _poll(lambda: count(keys.truth(3)) == [Recorded(key=keys.truth(3), received=6)], 10, "6 on truth/3")
+        assert count(keys.state(3)) == [Recorded(key=keys.state(3), received=0)]
+        assert [r for r in s.get(keys.recorded(keys.prefix + "/**"), timeout=2.0) if r.ok is not None] == []
+        agent = EventSink(s, keys, "agent/2", log)
+        agent.emit(0, "agent_end")
+        assert agent.confirm_recorded(timeout_s=10.0) == "confirmed"
+        rec.send_signal(signal.SIGSTOP)
+        try:
+            agent.emit(1, "agent_end")
+            t0 = time.monotonic()
+            assert agent.confirm_recorded(timeout_s=1.0) == "timed out"
+            assert 1.0 <= time.monotonic() - t0 < 3.0
+        finally:
+            rec.send_signal(signal.SIGCONT)
 
 
 # ---------------------------------------------------------------- MCAP reading

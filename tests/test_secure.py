@@ -25,7 +25,7 @@ import zenoh
 from formflight.shell.transport import Endpoints, free_tcp_port, open_session, wait_alive
 from formflight.tools.certs import CertsConfig, CertsError, acl_config, make_fleet_certs, write_zenoh_config
 from formflight.wire.keys import Keys
-from formflight.wire.messages import Event, Plan
+from formflight.wire.messages import Event, Plan, Recorded
 from tests.conftest import ROOT, SCENARIOS
 
 FLEET = "formation"
@@ -173,6 +173,44 @@ def test_robot3_cannot_publish_on_robot2_keys(certs, router, tmp_path):
     assert all(k != KEYS.alive("agent/2") for k, _ in tokens), tokens
 
 
+@pytest.mark.timeout(90)
+def test_only_the_recorder_answers_the_shutdown_handshake(certs, router, tmp_path):
+    """``recorded/<key>`` (how many events the recorder has: a process's last wait before it closes) is
+    answered through the router by the recorder's certificate only: robot 3's forged answer ("it has them
+    all") never reaches robot 1, which would then close early and lose its last events."""
+    key = KEYS.recorded(KEYS.event("agent/1"))
+    asked: list[str] = []
+
+    def answer(name: str, n: int):
+        def on_query(q) -> None:
+            asked.append(name)
+            q.reply(q.key_expr, Recorded(key=KEYS.event("agent/1"), received=n).to_bytes())
+        return on_query
+
+    def answers(s) -> list[int]:
+        return [Recorded.from_bytes(r.ok.payload.to_bytes()).received for r in s.get(key, timeout=5.0)
+                if r.ok is not None]
+
+    with open_session(_client(certs, "agent-1", router, tmp_path)) as a1, \
+            open_session(_client(certs, "agent-3", router, tmp_path)) as r3, \
+            open_session(_client(certs, "recorder", router, tmp_path)) as rec:
+        # Robot 3 declares first: had the router taken its declaration, it would be in place by the time
+        # the recorder's (declared after it) answers.
+        forged = r3.declare_queryable(KEYS.recorded(KEYS.prefix + "/**"), answer("agent-3", 10**6))
+        real = rec.declare_queryable(KEYS.recorded(KEYS.prefix + "/**"), answer("recorder", 2))
+        end = time.monotonic() + 10
+        while not (got := answers(a1)) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert got == [2]  # the recorder's answer arrives, and only it
+        real.undeclare()
+        end = time.monotonic() + 10
+        while (got := answers(a1)) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert got == []  # with the recorder gone nobody answers: robot 3's queryable was refused
+        forged.undeclare()
+    assert "agent-3" not in asked
+
+
 def test_acl_gives_each_robot_only_its_own_keys():
     acl = acl_config(FLEET, 4)
     rules = {r["id"]: r for r in acl["rules"]}
@@ -282,6 +320,9 @@ def test_formflight_up_secure_flies_and_a_stranger_cannot_join(children, tmp_pat
     assert summ["complete"] is True and summ["robots"]["1"]["tracking_error_m"]["p95"] < 0.03, summ["robots"]
     assert (out / "logs" / "router.log").exists() and "router listening on tls/127.0.0.1" in (
         out / "logs" / "router.log").read_text()
+    # The shutdown handshake passes the access control: only the recorder may answer recorded/**.
+    for name in ("world", "agent1"):
+        assert "the recorder has all" in (out / "logs" / f"{name}.log").read_text(), name
 
 
 def test_router_refuses_a_plain_profile_off_loopback():

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from formflight.wire.keys import Keys, parse_key
-from formflight.wire.messages import Clock, Command, Event, Plan, State, Status, Truth, WireError
+from formflight.wire.messages import Clock, Command, Event, Plan, Recorded, State, Status, Truth, WireError
 from formflight.wire.poly import PiecewisePolynomial
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
@@ -176,7 +176,7 @@ def test_malformed_plan_refused(fields, needle):
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=200))
 def test_garbage_never_escapes_as_another_exception(data):
-    for cls in (Clock, State, Truth, Command, Plan, Status, Event):
+    for cls in (Clock, State, Truth, Command, Plan, Status, Event, Recorded):
         try:
             cls.from_bytes(data, expect_id=1)
         except WireError:
@@ -190,7 +190,7 @@ def test_garbage_never_escapes_as_another_exception(data):
                                  st.lists(st.floats(), max_size=5), st.none())))
 def test_random_maps_refused_cleanly(d):
     data = msgpack.packb(d)
-    for cls in (Clock, State, Truth, Command, Plan, Status, Event):
+    for cls in (Clock, State, Truth, Command, Plan, Status, Event, Recorded):
         try:
             cls.from_bytes(data, expect_id=1)
         except WireError:
@@ -207,6 +207,20 @@ def test_keys_round_trip():
         parse_key("formflight/f1/state/x")
     with pytest.raises(ValueError, match="no meaning"):
         parse_key("formflight/f1/bogus")
+    asked = k.recorded(k.event("agent/1"))
+    assert asked == "formflight/f1/recorded/event/agent/1"
+    assert (parse_key(asked).kind, parse_key(asked).source) == ("recorded", "event/agent/1")
+    with pytest.raises(ValueError, match="not under formflight/f1/"):
+        k.recorded("formflight/f2/event/world")
+
+
+def test_the_recorders_answer_round_trips_and_is_refused_by_field():
+    r = Recorded(key="formflight/f1/event/world", received=12)
+    assert Recorded.from_bytes(r.to_bytes()) == r
+    with pytest.raises(WireError, match="Recorded.*received.*must be >= -1"):
+        Recorded.from_bytes(msgpack.packb({"key": "k", "received": -2}))
+    with pytest.raises(WireError, match="Recorded.*key"):
+        Recorded.from_bytes(msgpack.packb({"received": 3}))
 
 
 # ------------------------------------------------------------------------- the polynomial plan

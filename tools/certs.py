@@ -165,7 +165,8 @@ def acl_config(fleet: str, agents: int, observers: Sequence[str] = (), leader: i
     may *publish* (put/delete at the router's ingress) and declare liveliness tokens only on its own
     keys: robot i on ``plan/i``, ``done/i``, ``cmd/i``, ``status/i``, ``event/agent/i``, ``ack/agent/i`` and
     ``alive/agent/i``; ``formation/change`` only the leader's agent and the operator. A put that no rule
-    allows is dropped by the router, unseen by everyone else. ``observers`` (e.g. the launcher) may only read.
+    allows is dropped by the router, unseen by everyone else. Only the recorder may declare a queryable,
+    on ``recorded/**`` (the shutdown handshake). ``observers`` (e.g. the launcher) may only read.
     """
     prefix = Keys(fleet).prefix
     names = process_names(agents) + list(observers)
@@ -174,7 +175,10 @@ def acl_config(fleet: str, agents: int, observers: Sequence[str] = (), leader: i
          "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query", "reply"],
          "key_exprs": [f"{prefix}/**"]},
         {"id": "fleet-deliver", "permission": "allow", "flows": ["egress"],
-         "messages": ["put", "delete", "liveliness_token"], "key_exprs": [f"{prefix}/**"]},
+         "messages": ["put", "delete", "liveliness_token", "declare_queryable"], "key_exprs": [f"{prefix}/**"]},
+        # Only the recorder answers the shutdown handshake (recorded/<key>: what it has taken in).
+        {"id": "recorder-answer", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable"],
+         "key_exprs": [f"{prefix}/recorded/**"]},
     ]
     policies: list[dict[str, Any]] = [{"rules": ["fleet-read", "fleet-deliver"], "subjects": names}]
     subjects = [{"id": n, "cert_common_names": [n]} for n in names]
@@ -189,6 +193,8 @@ def acl_config(fleet: str, agents: int, observers: Sequence[str] = (), leader: i
             rules.append({"id": f"{n}-alive", "permission": "allow", "flows": ["ingress"],
                           "messages": ["liveliness_token"], "key_exprs": [f"{prefix}/{k}" for k in tokens]})
             own.append(f"{n}-alive")
+        if n == "recorder":
+            own.append("recorder-answer")
         if own:
             policies.append({"rules": own, "subjects": [n]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

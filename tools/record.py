@@ -17,6 +17,10 @@ waited for (the fleet is never blocked by its recorder). Every drop is counted p
 reported in the recorder's last event, ``recorder_end`` on ``event/recorder`` (recorded in the file
 itself). A writer that fails (disk full, ...) publishes ``recorder_failed`` with the reason, prints
 it, and the process exits 1.
+
+The shutdown handshake (docs/wire.md): the recorder counts the samples it takes in per key and answers a
+query on ``recorded/<key>`` with that count (``wire.messages.Recorded``), from Zenoh's thread; every
+fleet process asks it before closing its session, so its last events are in the file before it goes.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ import msgpack
 
 from formflight.shell.guard import BoundedCounter
 from formflight.shell.runtime import (
+    CONFIRM_TIMEOUT_S,
     EventSink,
     add_scenario_args,
     add_transport_args,
@@ -49,7 +54,7 @@ from formflight.shell.runtime import (
 from formflight.shell.transport import Endpoints, declare_alive, open_session
 from formflight.tools.mcapwrite import RecordingWriter
 from formflight.wire.keys import Keys
-from formflight.wire.messages import MAP_MARKERS, max_payload
+from formflight.wire.messages import MAP_MARKERS, Recorded, max_payload
 
 __all__ = ["RecorderConfig", "cli", "main"]
 
@@ -57,6 +62,7 @@ _MESSAGE_ENCODING = "msgpack"
 _U64_MAX = 2**64 - 1
 _POLL_S = 0.02  # the writer's longest sleep when the queue was nearly empty
 _BATCH_ENOUGH = 256  # a take this large means the writer is behind: take again at once
+_KEYS_COUNTED = 4096  # keys whose payload limit and arrivals are kept (a flood of made-up keys is not)
 
 
 @dataclass(frozen=True)
@@ -227,22 +233,37 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
     q = _BoundedQueue(config.queue_max_bytes, config.queue_max_items)
     writer_stop = threading.Event()
     errors: list[BaseException] = []
-    kinds: dict[str, int] = {}
+    keys = Keys(config.fleet)
+    # Per key: [its payload limit, samples taken in] — the counts answer the shutdown handshake.
+    kinds: dict[str, list[int]] = {}
     log = logging.getLogger("recorder")
 
     def _on_sample(sample) -> None:
         # Zenoh thread: check the size before copying, then enqueue only (never block).
         key = str(sample.key_expr)
-        cap = kinds.get(key)
-        if cap is None:
-            cap = max_payload(key_kind(key))
-            if len(kinds) < 4096:
-                kinds[key] = cap
+        entry = kinds.get(key)
+        if entry is None:
+            entry = [max_payload(key_kind(key)), 0]
+            if len(kinds) < _KEYS_COUNTED:
+                kinds[key] = entry
+        entry[1] += 1
         zb = sample.payload
-        if len(zb) > cap:
+        if len(zb) > entry[0]:
             q.drop("oversize", key)
             return
         q.put(key, zb.to_bytes(), time.time_ns())
+
+    asked_prefix = keys.recorded(keys.prefix + "/")
+
+    def _on_query(query) -> None:
+        # ``recorded/<key>``: how many samples on <key> have arrived (Recorded). A wildcard asks nothing.
+        asked = str(query.key_expr)
+        if "*" in asked or "$" in asked or not asked.startswith(asked_prefix):
+            return
+        key = keys.prefix + "/" + asked[len(asked_prefix):]
+        entry = kinds.get(key)
+        received = entry[1] if entry is not None else (0 if len(kinds) < _KEYS_COUNTED else -1)
+        query.reply(query.key_expr, Recorded(key=key, received=received).to_bytes())
 
     try:
         stream = open(out_path, "wb")  # noqa: SIM115 - closed below, after the writer thread
@@ -260,8 +281,9 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
         thread.start()
         try:
             with open_session(config.endpoints) as session:
-                events = EventSink(session, Keys(config.fleet), "recorder", log)
-                sub = session.declare_subscriber(Keys(config.fleet).all, _on_sample)
+                events = EventSink(session, keys, "recorder", log)
+                sub = session.declare_subscriber(keys.all, _on_sample)
+                answers = session.declare_queryable(keys.recorded(keys.prefix + "/**"), _on_query)
                 token = declare_alive(session, config.fleet, "recorder")
                 t_start, cpu_start = time.monotonic(), time.process_time()
                 try:
@@ -279,9 +301,15 @@ def main(config: RecorderConfig, stop: threading.Event | None = None) -> int:
                                     queue_max_items=q.max_items, wall_s=time.monotonic() - t_start,
                                     messages_per_s=sink.count / max(1e-9, time.monotonic() - t_start),
                                     cpu_s=time.process_time() - cpu_start)  # recording (start-up apart), every thread
-                        time.sleep(0.2)  # let it come back through the subscriber
+                        # Its own last word comes back through its subscriber: wait for it (bounded).
+                        own = kinds.get(keys.event("recorder"), [0, 0])
+                        deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+                        while own[1] < events.emitted and time.monotonic() < deadline:
+                            time.sleep(0.01)
+                            own = kinds.get(keys.event("recorder"), own)
                 finally:
                     token.undeclare()
+                    answers.undeclare()
                     sub.undeclare()
         finally:
             writer_stop.set()

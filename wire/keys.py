@@ -16,7 +16,8 @@ class ParsedKey:
 
     ``rx/<j>/plan/<i>`` parses as kind ``"rx"``, ``receiver=j``, ``sender=i``; ``state/<i>`` as kind
     ``"state"``, ``sender=i``; ``event/<source>``, ``ack/<source>`` and ``alive/<source>`` keep
-    ``source`` as text, and a source ``agent/<i>`` also gives ``sender=i``.
+    ``source`` as text, and a source ``agent/<i>`` also gives ``sender=i``; ``recorded/<key>`` keeps the
+    key it asks about (the part after the fleet prefix) as ``source``.
     """
 
     fleet: str
@@ -78,6 +79,15 @@ class Keys:
         """Lockstep acknowledgement of a tick by a participant other than an agent (e.g. netem)."""
         return f"{self.prefix}/ack/{name}"
 
+    def recorded(self, key: str) -> str:
+        """The recorder's queryable for ``key`` (a key of this fleet): asked ``recorded/<rest of key>``,
+        it answers with a :class:`formflight.wire.messages.Recorded` — how many samples on ``key`` it
+        has taken in (the shutdown handshake, docs/wire.md)."""
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            raise ValueError(f"key {key!r} is not under {head}")
+        return f"{self.prefix}/recorded/{key[len(head):]}"
+
     @property
     def netem_config(self) -> str:
         return f"{self.prefix}/netem/config"
@@ -109,6 +119,8 @@ def parse_key(key: str) -> ParsedKey:
     if kind in ("event", "alive", "ack") and rest:
         sender = _int_id(rest[1], key) if len(rest) == 2 and rest[0] == "agent" else None
         return ParsedKey(fleet, kind, sender=sender, source="/".join(rest))
+    if kind == "recorded" and rest:
+        return ParsedKey(fleet, kind, source="/".join(rest))
     if kind == "clock" and not rest:
         return ParsedKey(fleet, kind)
     if kind == "netem" and rest == ["config"]:

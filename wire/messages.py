@@ -29,6 +29,7 @@ __all__ = [
     "Status",
     "Event",
     "FormationChangeRequest",
+    "Recorded",
     "MESSAGE_TYPES",
     "COMMAND_MODES",
     "PLAN_ROLES",
@@ -54,6 +55,7 @@ _U64 = 2**64
 MAX_PAYLOAD_BYTES: dict[str, int] = {
     "clock": 256, "ack": 256, "done": 256, "state": 1024, "truth": 1024, "cmd": 1024, "plan": 320 * 1024,
     "rx": 320 * 1024, "status": 16 * 1024, "event": 1024 * 1024, "netem/config": 64 * 1024,
+    "recorded": 4096,
 }
 _MAX_PAYLOAD_OTHER = 64 * 1024
 # First byte of a MessagePack map: fixmap 0x80..0x8f, map16 0xde, map32 0xdf.
@@ -698,6 +700,26 @@ class Event:
 
 
 @dataclass(frozen=True)
+class Recorded:
+    """The recorder's answer to a query on ``recorded/<key>``: ``received``, how many samples on the
+    fleet key ``key`` it has taken in so far (written, or counted in its drops); −1 when ``key`` is
+    beyond the table of keys it counts. A process that has put ``n`` messages on ``key`` knows they
+    reached the recorder once ``received >= n`` (the shutdown handshake, docs/wire.md)."""
+
+    KIND: ClassVar[str] = "recorded"
+    key: str
+    received: int
+
+    def to_bytes(self) -> bytes:
+        return _pack({"key": str(self.key), "received": int(self.received)})
+
+    @classmethod
+    def from_bytes(cls, data: bytes, expect_id: int | None = None) -> Recorded:
+        r = _Reader("Recorded", _unpack("Recorded", data))
+        return cls(key=r.str("key"), received=r.int("received", -1))
+
+
+@dataclass(frozen=True)
 class FormationChangeRequest:
     """``formation/change``: a run-time change of formation (wire/formation_change.py), from the leader
     (``id`` its robot id) or an operator (``id`` 0). ``t_ns`` when sent; the change starts at fleet time
@@ -773,4 +795,5 @@ class FormationChangeRequest:
 MESSAGE_TYPES: dict[str, type] = {
     "clock": Clock, "ack": Clock, "done": Clock, "state": State, "truth": Truth, "cmd": Command, "plan": Plan,
     "rx": Plan, "status": Status, "event": Event, "formation/change": FormationChangeRequest,
+    "recorded": Recorded,
 }

@@ -264,7 +264,7 @@ class _World:
                          step_us_per_vehicle=step_cpu * 1e6 / max(1, n_ticks * self.steps_per_tick * len(self.ids)))
         self.log.info("run end: %.1f s fleet time in %.2f s wall (RTF %.2f)", s.duration_s, wall,
                       s.duration_s / max(wall, 1e-9))
-        time.sleep(0.2)  # let the last messages leave before the session closes
+        self.events.confirm_recorded()  # the shutdown handshake: run_end is in the record before we go
         return 0
 
 
