@@ -285,6 +285,14 @@ class _Agent:
         c2 = ct()
         split["plans"] += c1 - c0
         split["core"] += c2 - c1
+        # The answer the world waits for goes first: in lockstep everything after it (the plan, the done
+        # marker, events, status) runs while the world steps physics, on the CPU that would idle.
+        if self.core.has_vehicle:
+            self.cmd_seq += 1
+            self.pub_cmd.put(Command(id=self.id, seq=self.cmd_seq, t_ns=t_ns, mode=out.mode, thrust=out.thrust_n,
+                                     q_d=out.q_d, w_d=out.w_d, f=out.f, session=self.session_id).to_bytes())
+        else:
+            self.pub_ack.put(Clock(t_ns=t_ns, tick=t_ns // self.core.tick_ns).to_bytes())
         if out.plan is not None:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,
                                                    "leader" if self.core.is_leader else "follower",
@@ -299,12 +307,6 @@ class _Agent:
                 st["figures"]["clock_offset_ms"] = float(min(self.offsets_ms, key=abs))
             self.pub_status.put(Status(id=self.id, t_ns=t_ns, mode=st["mode"], weights=st["weights"],
                                        ages=st["ages"], figures=st["figures"]).to_bytes())
-        if self.core.has_vehicle:
-            self.cmd_seq += 1
-            self.pub_cmd.put(Command(id=self.id, seq=self.cmd_seq, t_ns=t_ns, mode=out.mode, thrust=out.thrust_n,
-                                     q_d=out.q_d, w_d=out.w_d, f=out.f, session=self.session_id).to_bytes())
-        else:
-            self.pub_ack.put(Clock(t_ns=t_ns, tick=t_ns // self.core.tick_ns).to_bytes())
         split["publish"] += ct() - c2
 
     def run(self) -> int:
