@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -24,11 +25,11 @@ _SHORT = ["schedule.takeoff_at_s=0.2", "schedule.takeoff_s=1.5", "schedule.goto_
           "fleet.duration_s=7.5"]
 
 
-def _fly(children, tmp_path, n: int, timeout_s: float):
+def _fly(children, tmp_path, n: int, timeout_s: float, *flags: str):
     scen_file = tmp_path / f"grid{n}.toml"
     scen_file.write_text(scenario_toml(ScenarioSpec("grid", n, neighbours=3, duration_s=5.0)))
     out = tmp_path / "run"
-    args = ["-m", "formflight", "up", str(scen_file), "--out", str(out), "--no-progress", "--log-level", "WARNING"]
+    args = ["-m", "formflight", "up", str(scen_file), "--out", str(out), "--no-progress", *flags]
     for o in _SHORT:
         args += ["--set", o]
     p = children.start(args, log=tmp_path / "up.log")
@@ -95,9 +96,20 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     return figures
 
 
+def _check_handshake(out: Path, run, sources: list[str]) -> None:
+    """Each process closed its session only once the recorder had all its events (the shutdown handshake):
+    its log's count is the number of its events in the file, and none waited in vain."""
+    for src in sources:
+        log = (out / "logs" / f"{src.replace('/', '')}.log").read_text()
+        said = re.findall(r"the recorder has all (\d+) events", log)
+        in_file = sum(1 for e in run.events if e["source"] == src)
+        assert said == [str(in_file)] and "the record may miss" not in log, (src, said, in_file)
+
+
 @pytest.mark.timeout(180)
 def test_sixteen_robots_fly_a_grid_to_the_end(children, tmp_path):
-    scen, run, summ = _fly(children, tmp_path, 16, timeout_s=150)
+    scen, run, summ = _fly(children, tmp_path, 16, 150, "--log-level", "WARNING")
+    assert summ["topology"] == "peers"  # auto: below STAR_FROM_ROBOTS the mesh
     # Measured (lockstep, lab plant): worst graph edge RMS 1.55 cm (pair 11-16); bound 1.5x.
     _check_fleet(scen, run, summ, shape_bound_m=0.023)
 
@@ -105,9 +117,25 @@ def test_sixteen_robots_fly_a_grid_to_the_end(children, tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(1500)
 def test_sixty_four_robots_fly_a_grid_to_the_end(children, tmp_path):
-    scen, run, summ = _fly(children, tmp_path, 64, timeout_s=1400)
+    scen, run, summ = _fly(children, tmp_path, 64, 1400, "--log-level", "WARNING")
+    assert summ["topology"] == "router"  # auto: a star from STAR_FROM_ROBOTS robots
     # Measured (lockstep, lab plant): worst graph edge RMS 2.58 cm (pair 39-48); bound 1.5x. ~4 min on 2 cores.
     _check_fleet(scen, run, summ, shape_bound_m=0.039)
+
+
+@pytest.mark.timeout(120)
+def test_four_robots_fly_a_grid_through_one_plain_router(children, tmp_path):
+    """``formflight up --router``: every process a client of one plain router on loopback (the star that
+    costs less than the peer mesh at 64 robots, docs/performance.md); the same flight, the router's CPU in
+    the summary, and every process's end events confirmed in the record before it closed."""
+    scen, run, summ = _fly(children, tmp_path, 4, 100, "--router")
+    # Measured (lockstep, lab plant): worst graph edge RMS 0.798 cm (pair 1-4), to the last digit the peer
+    # mesh's (a lockstep flight does not depend on the transport's topology); bound 1.5x.
+    _check_fleet(scen, run, summ, shape_bound_m=0.012)
+    assert summ["topology"] == "router"
+    assert 0 < summ["processes"]["router"]["cpu_s"] < summ["wall_time_s"] * os.cpu_count()
+    assert "router listening on tcp/127.0.0.1" in (tmp_path / "run" / "logs" / "router.log").read_text()
+    _check_handshake(tmp_path / "run", run, ["world", *(f"agent/{r.id}" for r in scen.robot)])
 
 
 def test_the_progress_line_names_who_is_not_ready():
@@ -173,3 +201,16 @@ def test_the_leaders_resends_keep_to_the_radio():
         t, b, _ = _leader_sends(base, [*course, "leader.radio_kbps=57.6"])
         t0, b0, _ = _leader_sends(base, course)
         assert np.array_equal(t, t0) and np.array_equal(b, b0), course
+
+
+def test_auto_topology_is_a_star_from_star_from_robots():
+    from formflight.tools.launch import STAR_FROM_ROBOTS, LaunchConfig, topology_of
+
+    cfg = LaunchConfig(scenario_path=Path("x.toml"), out_dir=Path("out"))
+    assert [topology_of(cfg, n) for n in (1, 16, STAR_FROM_ROBOTS - 1, STAR_FROM_ROBOTS, 64)] == [
+        "peers", "peers", "peers", "router", "router"]
+    assert topology_of(LaunchConfig(Path("x"), Path("o"), topology="peers"), 64) == "peers"
+    assert topology_of(LaunchConfig(Path("x"), Path("o"), topology="router"), 1) == "router"
+    assert topology_of(LaunchConfig(Path("x"), Path("o"), secure=True, topology="peers"), 4) == "secure router"
+    with pytest.raises(ValueError, match="topology: must be one of"):
+        topology_of(LaunchConfig(Path("x"), Path("o"), topology="mesh"), 4)

@@ -389,12 +389,13 @@ def _load() -> tuple[float, float, float]:
 
 def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, duration_s: float = 8.0,
                 rho: float | None = None, out_dir: Path | None = None,
-                progress: Any = None, pin_cpus: str = "auto") -> dict[str, dict[str, Any]]:
+                progress: Any = None, pin_cpus: str = "auto", topology: str = "auto") -> dict[str, dict[str, Any]]:
     """The fleet at N robots (issue 11): a ``grid`` of N (the leader and N-1 followers each hearing its
     ``neighbours`` nearest, ``formflight scenario``), the paper's course of ``duration_s``, lockstep, the lab
     plant, flown through the real processes one N after another; every figure read from its summary.json.
     ``rho``: through netem with that success probability (else each robot listens directly); ``pin_cpus``:
-    the launcher's (``formflight up --pin-cpus``). ``{N: figures}``.
+    the launcher's (``formflight up --pin-cpus``); ``topology``: the launcher's (``formflight up --topology``:
+    ``auto``, ``peers``, ``router``). ``{N: figures}``.
     """
     from formflight.tools.launch import LaunchConfig, launch
     from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
@@ -411,12 +412,13 @@ def bench_scale(robots: Sequence[int] = (1, 4, 16, 64), neighbours: int = 3, dur
             load0 = _load()
             t0 = time.monotonic()
             rc = launch(LaunchConfig(scenario_path=scen_file, out_dir=run, progress=False, log_level="WARNING",
-                                     print_summary=False, startup_timeout_s=120.0, pin_cpus=pin_cpus))
+                                     print_summary=False, startup_timeout_s=120.0, pin_cpus=pin_cpus,
+                                     topology=topology))
             wall = time.monotonic() - t0
             summ = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
             res[str(n)] = r = _scale_figures(summ, n)
             r.update(exit=rc, launch_wall_s=wall, load_before=load0, load_after=_load(), cores=os.cpu_count(),
-                     cpu_pinning=summ.get("cpu_pinning"))
+                     cpu_pinning=summ.get("cpu_pinning"), topology=summ.get("topology"))
             if progress is not None:
                 progress(n, r)
     return res
@@ -447,6 +449,7 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
     fleet = summ.get("duration_s") or None
     nt = summ.get("netem_totals") or {}
     ticks = (world.get("steps") or 0) / 10 or None  # 10 physics steps per 100 Hz tick
+    router_cpu = ((summ.get("processes") or {}).get("router") or {}).get("cpu_s")
     qp = [float(r["solve_us"]["p99"]) for r in fol if r.get("solve_us")]
     qp_cpu = [float(r["solve_cpu_us"]["p99"]) for r in fol if r.get("solve_cpu_us")]
     return {
@@ -472,6 +475,8 @@ def _scale_figures(summ: dict[str, Any], n: int) -> dict[str, Any]:
         "netem_deliveries_per_fleet_s": nt.get("deliveries_per_fleet_s"),
         "netem_deliveries_per_wall_s": (nt["delivered"] / wall) if wall and nt.get("delivered") else None,
         "netem_cpu_per_fleet_s": (nt["cpu_s"] / fleet) if fleet and nt.get("cpu_s") is not None else None,
+        # the router of a star (formflight up --router/--secure), sampled by the launcher from spawn to the end
+        "router_cpu_per_fleet_s": (router_cpu / fleet) if fleet and router_cpu is not None else None,
         "startup_s": summ.get("startup_s"),
         "agent_startup_s_max": (summ.get("agent_startup_s") or {}).get("max"),
         "rss_per_agent_mb": (summ.get("rss_per_agent_mb") or {}).get("median"),
@@ -555,7 +560,7 @@ def scale_plot(res: dict[str, dict[str, Any]], path: Path) -> Path:
 
 def scale_main(argv: Sequence[str]) -> int:
     """``formflight bench scale``."""
-    from formflight.tools.launch import PIN_MODES
+    from formflight.tools.launch import PIN_MODES, TOPOLOGIES
 
     ap = argparse.ArgumentParser(prog="formflight bench scale",
                                  description="the fleet at N robots (grid, k nearest heard, lockstep, the lab "
@@ -567,6 +572,8 @@ def scale_main(argv: Sequence[str]) -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the scenarios and run folders here")
     ap.add_argument("--pin-cpus", choices=PIN_MODES, default="auto",
                     help="the launcher's CPU pinning (formflight up --pin-cpus; default auto)")
+    ap.add_argument("--topology", choices=TOPOLOGIES, default="auto",
+                    help="the launcher's (formflight up --topology: auto, peers, router; default auto)")
     ap.add_argument("--plot", type=Path, default=None, help="write the curve as a PNG here")
     ap.add_argument("--json", action="store_true", help="print one JSON object (units in the key names)")
     a = ap.parse_args(argv)
@@ -574,18 +581,22 @@ def scale_main(argv: Sequence[str]) -> int:
 
     def show(n: int, r: dict[str, Any]) -> None:
         if not a.json:
-            print(f"N={n:<3} RTF {_f(r['real_time_factor'])}  CPU/follower {_f(r['cpu_per_follower_per_fleet_s'])} "
+            print(f"N={n:<3} {r['topology'] or '?'}  RTF {_f(r['real_time_factor'])}  "
+                  f"CPU/follower {_f(r['cpu_per_follower_per_fleet_s'])} "
                   f"core-s per fleet s (main {_f(r['main_thread_cpu_per_follower_per_fleet_s'])})  world "
                   f"{_f(r['world_step_us_per_vehicle'])} µs/step/vehicle  recorder {_f(r['recorder_msg_per_wall_s'])} "
                   f"msg/s, {r['recorder_dropped']} dropped  netem {_f(r['netem_deliveries_per_wall_s'])} deliveries/s "
                   f"({_f(r['netem_cpu_per_fleet_s'])} core-s per fleet s)  "
-                  f"startup {_f(r['startup_s'])} s  RSS/agent {_f(r['rss_per_agent_mb'])} MB  radio peak "
+                  + (f"router {_f(r['router_cpu_per_fleet_s'])} core-s per fleet s  "
+                     if r["router_cpu_per_fleet_s"] is not None else "")
+                  + f"startup {_f(r['startup_s'])} s  RSS/agent {_f(r['rss_per_agent_mb'])} MB  radio peak "
                   f"{_f(r['radio_kbps_peak_1s_follower_max'])} / {_f(r['radio_kbps_peak_1s_leader'])} kbps  "
                   f"QP p99 {_f(r['qp_p99_us_max'])} µs wall, {_f(r['qp_cpu_p99_us_max'])} CPU  "
                   f"(load {r['load_before'][0]:.1f} -> {r['load_after'][0]:.1f}, "
                   f"{r['cores']} cores; exit {r['exit']})", flush=True)
 
-    res = bench_scale(ns, a.neighbours, a.duration_s, a.rho, a.out, progress=show, pin_cpus=a.pin_cpus)
+    res = bench_scale(ns, a.neighbours, a.duration_s, a.rho, a.out, progress=show, pin_cpus=a.pin_cpus,
+                      topology=a.topology)
     if a.plot is not None:
         scale_plot(res, a.plot)
     if a.json:

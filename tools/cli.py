@@ -12,7 +12,7 @@ __all__ = ["main"]
 
 
 def _up(argv: Sequence[str]) -> int:
-    from formflight.tools.launch import PIN_MODES, LaunchConfig, launch
+    from formflight.tools.launch import PIN_MODES, STAR_FROM_ROBOTS, TOPOLOGIES, LaunchConfig, launch
     from formflight.wire.scenario import DEFAULT_SCENARIO, ScenarioError
 
     ap = argparse.ArgumentParser(prog="formflight up", description="run a whole fleet on this machine")
@@ -25,6 +25,12 @@ def _up(argv: Sequence[str]) -> int:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--secure", action="store_true",
                     help="mutual TLS and access control: per-run certificates, a router, every process its client")
+    ap.add_argument("--topology", choices=TOPOLOGIES, default="auto",
+                    help="peers: a mesh (the world listens); router: a star, one plain router on loopback, every "
+                         f"process its client; auto (default): the star from {STAR_FROM_ROBOTS} robots "
+                         "(docs/performance.md)")
+    ap.add_argument("--router", dest="topology", action="store_const", const="router",
+                    help="the same as --topology router")
     ap.add_argument("--log-level", default="INFO")
     ap.add_argument("--json", dest="as_json", action="store_true",
                     help="print summary.json on stdout (instead of the summary lines on stderr)")
@@ -52,7 +58,7 @@ def _up(argv: Sequence[str]) -> int:
     rc = launch(LaunchConfig(scenario_path=scen_path, out_dir=out, overrides=tuple(overrides),
                              progress=not a.no_progress, log_level=a.log_level, view=a.view or a.view_wait,
                              view_host=a.view_host, view_port=a.view_port, view_wait=a.view_wait,
-                             foxglove=a.foxglove, print_summary=not a.as_json, secure=a.secure,
+                             foxglove=a.foxglove, print_summary=not a.as_json, secure=a.secure, topology=a.topology,
                              pin_cpus=a.pin_cpus))
     if a.as_json and (out / "summary.json").exists():
         print((out / "summary.json").read_text())

@@ -6,7 +6,15 @@ world waits for every process's liveliness token before the first tick, so nothi
 ``secure`` (``formflight up --secure``) the run gets its own fleet CA and certificates
 (``<out>/certs``), a ``formflight router`` on ``tls/127.0.0.1:<port>`` with the access control, and
 every process is a mutual-TLS client of it: a process on this machine without the run's certificates
-cannot join, and a member can publish only its own keys (docs/security.md).
+cannot join, and a member can publish only its own keys (docs/security.md). With ``router``
+(``formflight up --topology router``; by default from :data:`STAR_FROM_ROBOTS` robots) the same star
+without TLS: a plain ``formflight router`` on ``tcp/127.0.0.1:<port>``, every process its client — at 64
+robots it costs each process less than the peer mesh (docs/performance.md). summary.json says which
+(``topology``).
+
+Every process ends with the shutdown handshake (``EventSink.confirm_recorded``): it closes its session
+only once the recorder has its last events, so a busy hub cannot lose them. The launcher stops the
+agents, netem and the view first, then the recorder, then the router.
 
 When it stops (docs/security.md, failsafe and continue):
 
@@ -57,9 +65,15 @@ from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 
-__all__ = ["LaunchConfig", "PIN_MODES", "launch", "pinned_cpus", "write_json_atomic"]
+__all__ = ["LaunchConfig", "PIN_MODES", "STAR_FROM_ROBOTS", "TOPOLOGIES", "launch", "pinned_cpus", "topology_of",
+           "write_json_atomic"]
 
 PIN_MODES = ("auto", "on", "off")
+TOPOLOGIES = ("auto", "peers", "router")
+# "auto" flies a fleet this large or larger as a star through one router: at 64 robots it cost every process
+# less than the mesh (RTF +30 %: five star runs against three), at 16 and 32 the two were level
+# (docs/performance.md, stop 22).
+STAR_FROM_ROBOTS = 32
 
 _TAIL_LINES = 40
 
@@ -80,6 +94,10 @@ class LaunchConfig:
     foxglove: bool = False  # write foxglove.mcap (formflight export foxglove) beside run.mcap
     print_summary: bool = True  # the human lines on stderr
     secure: bool = False
+    # TOPOLOGIES: "peers" — the world listens, every other process its peer (a mesh); "router" — a star, one
+    # plain-TCP router on loopback, every process its client; "auto" — the star from STAR_FROM_ROBOTS robots
+    # (docs/decisions.md). --secure is always a star.
+    topology: str = "auto"
     pin_cpus: str = "auto"  # PIN_MODES: each local process on one CPU, round robin (docs/decisions.md)
 
 
@@ -96,6 +114,7 @@ class _Proc:
     ready_at: float | None = None  # when its liveliness token appeared (the launcher watches them)
     rss_peak_kb: int | None = None  # VmHWM, sampled from /proc while it runs
     cpus: list[int] | None = None  # the CPUs it may run on, as the kernel has them (one when pinned)
+    cpu_s: float | None = None  # its CPU (every thread) from spawn to the flight's end, sampled from /proc each second
 
     @property
     def token(self) -> str | None:
@@ -203,19 +222,35 @@ def _rss_peak_kb(pid: int) -> int | None:
     return None
 
 
-def _sample_rss(procs: Sequence[_Proc]) -> None:
+def _cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, s, every thread) of a live process so far, None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after "pid (comm)": state is fields[0]
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _sample_procs(procs: Sequence[_Proc]) -> None:
+    """Each live process's peak RSS and CPU so far (the router reports neither itself)."""
     for p in procs:
         if p.popen.poll() is None:
             kb = _rss_peak_kb(p.popen.pid)
             if kb is not None:
                 p.rss_peak_kb = max(kb, p.rss_peak_kb or 0)
+            cpu = _cpu_s(p.popen.pid)
+            if cpu is not None:
+                p.cpu_s = cpu
 
 
 def _process_figures(procs: Sequence[_Proc], t_launch: float, t_first_tick: float | None) -> dict[str, Any]:
     """``summary.json``'s start-up and memory figures: per process its start-up time (spawn → its liveliness
-    token) and peak RSS; the fleet's start-up (launch → first tick) and the agents' RSS (median, max)."""
+    token), peak RSS and CPU from spawn to the flight's end (``cpu_s``, start-up included); the fleet's
+    start-up (launch → first tick) and the agents' RSS (median, max)."""
     per = {p.name: {"startup_s": None if p.ready_at is None else round(p.ready_at - p.spawned_at, 3),
                     "rss_peak_mb": None if p.rss_peak_kb is None else round(p.rss_peak_kb / 1024, 1),
+                    "cpu_s": None if p.cpu_s is None else round(p.cpu_s, 3),
                     "cpus": p.cpus} for p in procs}
     agents = sorted(p.rss_peak_kb / 1024 for p in procs if p.name.startswith("agent") and p.rss_peak_kb)
     up = [p.ready_at - p.spawned_at for p in procs if p.name.startswith("agent") and p.ready_at is not None]
@@ -330,6 +365,18 @@ class _Secure:
         return ["--mode", "client", "--zenoh-config", self.config(name)]
 
 
+def topology_of(cfg: LaunchConfig, robots: int) -> str:
+    """How the launcher connects a fleet of ``robots``: ``"secure router"`` (--secure), ``"router"`` or
+    ``"peers"`` (``cfg.topology``, ``"auto"`` resolved by :data:`STAR_FROM_ROBOTS`)."""
+    if cfg.topology not in TOPOLOGIES:
+        raise ValueError(f"topology: must be one of {TOPOLOGIES}, got {cfg.topology!r}")
+    if cfg.secure:
+        return "secure router"
+    if cfg.topology == "auto":
+        return "router" if robots >= STAR_FROM_ROBOTS else "peers"
+    return cfg.topology
+
+
 def launch(cfg: LaunchConfig) -> int:
     """Run the scenario; returns the exit status (0 when the run completed)."""
     scen: Scenario = load_scenario(cfg.scenario_path, cfg.overrides)  # refused here, before any process
@@ -366,8 +413,11 @@ def launch(cfg: LaunchConfig) -> int:
     t_launch = time.monotonic()
     t_first_tick: float | None = None
     stack = contextlib.ExitStack()
-    # World and recorder, the router (secure), netem, the view, the agents: the processes this launcher starts.
-    n_procs = 2 + cfg.secure + (scen.netem is not None) + cfg.view + len(scen.robot)
+    # World and recorder, the router (a star: secure or router), netem, the view, the agents: the
+    # processes this launcher starts.
+    topology = topology_of(cfg, len(scen.robot))
+    star = topology != "peers"
+    n_procs = 2 + star + (scen.netem is not None) + cfg.view + len(scen.robot)
     cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
     order = itertools.count()
 
@@ -375,17 +425,25 @@ def launch(cfg: LaunchConfig) -> int:
         return _spawn(name, args, logs, env, None if cpus is None else cpus[next(order) % len(cpus)])
     try:
         secure = _Secure(out, scen, port, view=cfg.view) if cfg.secure else None
-        if secure is not None:
-            router = spawn("router", ["tools.router", "--zenoh-config", secure.config("router"),
-                                      "--log-level", cfg.log_level])
+        if star:  # the hub first: every other process is its client
+            where = ["--zenoh-config", secure.config("router")] if secure else ["--listen", loopback_endpoint(port)]
+            router = spawn("router", ["tools.router", *where, "--log-level", cfg.log_level])
             procs.append(router)
             _wait_port(port, cfg.startup_timeout_s, router)
+        if secure is not None:
             hub = secure.endpoint
 
             def conn(name: str) -> list[str]:
                 return secure.args(name)
             world_args = secure.args("world")
             watch_ep = Endpoints(mode="client", config_file=secure.config("launcher"))
+        elif star:
+            hub = loopback_endpoint(port)
+
+            def conn(name: str) -> list[str]:
+                return ["--mode", "client", "--connect", hub]
+            world_args = conn("world")
+            watch_ep = Endpoints(mode="client", connect=(hub,))
         else:
             hub = loopback_endpoint(port)
 
@@ -397,7 +455,7 @@ def launch(cfg: LaunchConfig) -> int:
         require += ["--require", "view"] if cfg.view else []
         world = spawn("world", ["world.process", *common, *world_args, *require])
         procs.append(world)
-        if secure is None:
+        if not star:
             _wait_port(port, cfg.startup_timeout_s, world)
         (out / "endpoint").write_text(hub + "\n")  # readiness signal: where to connect to watch the run
         # The launcher's own session, before the others start: it sees each process's liveliness token
@@ -456,7 +514,7 @@ def launch(cfg: LaunchConfig) -> int:
             progress.update(t_fleet, waiting, len(starting))
             if time.monotonic() - last_rss >= 1.0:
                 last_rss = time.monotonic()
-                _sample_rss(procs)
+                _sample_procs(procs)
             for rid, t_s in list(crash_at.items()):
                 if fleet_s() >= t_s:
                     agents[rid].expected_exit = True
@@ -488,7 +546,7 @@ def launch(cfg: LaunchConfig) -> int:
         progress.update(fleet_s())
         progress.close()
         sub.undeclare()
-        _sample_rss(procs)
+        _sample_procs(procs)
         for p in procs:
             p.ready_at = seen.get(p.token or "")
         # Agents first (they emit their final events), the recorder last so it records them.
@@ -515,7 +573,8 @@ def launch(cfg: LaunchConfig) -> int:
         print(f"formflight: logs not written in {logs}: " + "; ".join(f"{k}: {v}" for k, v in bad_logs.items())
               + " (their last lines are shown above when a process died)", file=sys.stderr)
     status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary,
-                             {**_process_figures(procs, t_launch, t_first_tick), "cpu_pinning": cpus})
+                             {**_process_figures(procs, t_launch, t_first_tick), "cpu_pinning": cpus,
+                              "topology": topology})
     if cfg.foxglove and status == 0 and (out / "run.mcap").exists():
         from formflight.tools.export import export_foxglove
 
