@@ -195,6 +195,12 @@ class _Schedule:
         return any(s <= t < e and g.get(a, -1) != g.get(b, -1) for s, e, g in self.parts)
 
 
+def _least_delay_ns(p: LinkParams) -> int:
+    if p.jitter_dist == "normal" and p.jitter_ms > 0.0:
+        return 0
+    return int(round(p.delay_ms * _NS_PER_MS))  # t_del rounds delay + jitter >= delay: never below this
+
+
 def _jitter_ms(p: LinkParams, u: float) -> float:
     """Extra latency (ms) from one uniform u ∈ [0, 1), by inverse CDF so every law uses one draw."""
     j = p.jitter_ms
@@ -286,6 +292,14 @@ class LinkModel:
         # than per message (the world's vehicle links submit 2N a tick).
         self._out = {i: tuple((j, self._rng(i, j), self._acc_for(i, j), config.params(i, j)) for j in js)
                      for i, js in dests.items()}
+
+    def least_delay_ns(self) -> int:
+        """The least latency a message submitted now can have on any of this model's links (ns): a message
+        sent at t is never delivered before t + this. The smallest fixed ``delay_ms`` (jitter only adds,
+        airtime and order only delay), 0 on a link whose normal jitter may take the delay back (there
+        ``delay + jitter >= 0`` is the only bound). The world steps this far ahead of the commands it
+        waits for (world/process.py)."""
+        return min((_least_delay_ns(p) for outs in self._out.values() for *_, p in outs), default=0)
 
     def set_params(self, default: LinkParams | None = None, links: Mapping[tuple[int, int], LinkParams] | None = None,
                    outages: Iterable[Outage] | None = None, partitions: Iterable[Partition] | None = None,

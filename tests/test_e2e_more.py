@@ -15,11 +15,20 @@ _NS = 1_000_000_000
 
 @pytest.mark.timeout(300)
 def test_lockstep_runs_with_the_same_seed_are_identical(children, tmp_path):
-    """The same seed, the same bytes — whichever CPUs the processes ran on: the formation (followers' QPs,
-    the lab plant) once pinned one process per CPU and once left to the scheduler (the launcher gives every
-    process one linear-algebra thread: shell.runtime.MATH_THREADS_ENV)."""
+    """The same seed, the same bytes — whichever CPUs the processes ran on, and whether the world steps ahead
+    of the commands or not: the formation (followers' QPs, the lab plant) once pinned one process per CPU with
+    the world's physics overlapping the agents' tick (fleet.lockstep_overlap, 8 of 10 steps before the
+    commands) and once left to the scheduler without (the launcher gives every process one linear-algebra
+    thread: shell.runtime.MATH_THREADS_ENV)."""
     o = ["leader.duration_s=3", "fleet.seed=7"]
-    runs = [_fly(children, tmp_path, f"det_{pin}", o, up_args=("--pin-cpus", pin)) for pin in ("on", "off")]
+    runs = [_fly(children, tmp_path, f"det_{pin}", o + [f"fleet.lockstep_overlap={overlap}"],
+                 up_args=("--pin-cpus", pin)) for pin, overlap in (("on", "true"), ("off", "false"))]
+    ends = [next(e["details"] for e in run.events if e["kind"] == "run_end") for _, run in runs]
+    assert [d["steps_ahead"] for d in ends] == [8, 0]  # the lab's command radio: 7.8 ms at least
+    # Every tick announced before the physics got there but the first two (no sample through the state path
+    # yet: 10 ms + U[0, 5] ms); none without the overlap.
+    ticks = ends[0]["steps"] // 10
+    assert ticks - 3 <= ends[0]["announced_ticks"] < ticks and ends[1]["announced_ticks"] == 0
     streams = []
     for _, run in runs:
         msgs = [(topic, t, payload) for topic, t, payload in iter_messages(run.path)

@@ -359,6 +359,9 @@ def test_accounting_and_order_invariants(rho, delay, jitter, dist, bw, qlim, kee
     out += m.pop_due(2**62)
     assert m.next_due_ns() is None and m.pending() == 0
     assert all(d.t_deliver_ns >= d.t_sent_ns for d in out)
+    least = m.least_delay_ns()  # the bound the world steps ahead by (world/process.py)
+    assert least == (0 if dist == "normal" and jitter > 0 else round(delay * MS))
+    assert all(d.t_deliver_ns - d.t_sent_ns >= least for d in out)
     for s in m.stats().values():
         assert s.in_flight == 0
         assert s.sent == s.delivered + s.dropped_loss + s.dropped_outage + s.dropped_partition + s.dropped_queue
@@ -367,6 +370,23 @@ def test_accounting_and_order_invariants(rho, delay, jitter, dist, bw, qlim, kee
         for link in {(d.src, d.dst) for d in out}:
             seqs = [d.seq for d in out if (d.src, d.dst) == link]
             assert seqs == sorted(seqs)
+
+
+def test_least_delay_is_the_smallest_over_the_links():
+    """The least delay is that of the fastest link; a normal jitter's link has none (it may take the delay
+    back); the lab's command radio (7.8 ms + U[0, 5] ms) 7.8 ms, which no delivery beats."""
+    slow, fast = LinkParams(delay_ms=12.0, jitter_ms=3.0), LinkParams(delay_ms=4.25, jitter_ms=9.0,
+                                                                      jitter_dist="exponential")
+    m = LinkModel(NetemConfig(default=slow, links={(1, 2): fast}), [1, 2, 3], seed=1)
+    assert m.least_delay_ns() == 4_250_000
+    m.set_params(links={(1, 2): LinkParams(delay_ms=30.0, jitter_ms=1.0, jitter_dist="normal")})
+    assert m.least_delay_ns() == 0
+    lab = LinkParams(success_prob=1.0, delay_ms=7.8, jitter_ms=5.0)
+    m = LinkModel(NetemConfig(default=lab), [0, 1], seed=3)
+    out = _run(m, [(k * 10 * MS, k % 2, b"c") for k in range(2000)])
+    assert m.least_delay_ns() == 7_800_000
+    assert min(d.t_deliver_ns - d.t_sent_ns for d in out) >= 7_800_000
+    assert min(d.t_deliver_ns - d.t_sent_ns for d in out) < 7_810_000  # the bound is met, not loose
 
 
 def test_submit_refuses_time_going_backwards_and_unknown_sender():

@@ -83,6 +83,9 @@ class FleetConfig:
     duration_s: float | None = None  # None: derived from the schedule (see Scenario.duration_s)
     seed: int = 0
     lockstep_timeout_s: float = 2.0
+    # lockstep: the world steps the physics this tick's commands cannot reach yet (the command link's least
+    # delay) while the agents compute them; the flight is the same to the last bit either way.
+    lockstep_overlap: bool = True
     progress: bool = True
     clock_offset_warn_ms: float = 10.0  # realtime: warn when an agent's clock is further off the world's
 

@@ -8,6 +8,14 @@ Lockstep tick k (period 1/control.rate_hz, 10 ms by default):
      ``fleet.lockstep_timeout_s`` of wall time is silent for that tick (its vehicle keeps its last
      command; the firmware failsafe takes over after ``world.cmd_timeout_s``);
   3. hand the commands to the firmware and step physics and firmware ``1000/rate_hz`` times at 1 kHz.
+The overlap (``fleet.lockstep_overlap``, on by default; docs/decisions.md): with an emulated command link
+(the "lab" preset's radio) a command of t_k cannot act before t_k plus the link's least delay (7.8 ms),
+so the world steps that far *before* step 2, while the agents compute, and only the rest after it; with
+an emulated state path that delays every sample (the lab's: >= 10 ms), the states it delivers at t_k+1
+left at a tick already stepped, so the world announces tick k+1 (clock and states) as soon as tick k's
+commands are in and steps the rest of tick k while the agents compute k+1 — its mocap samples and truths
+follow when it gets there. The physics is then off the lockstep's critical path, and the flight is the
+same to the last bit: every step sees the same commands, every agent the same states.
 In realtime the same loop is paced by the wall clock and never waits for anyone.
 
 A command is applied only if :class:`formflight.shell.lockstep.CommandGate` takes it: it answers the
@@ -46,7 +54,7 @@ from formflight.wire.messages import Clock, Command, State, Truth
 from formflight.wire.scenario import Scenario
 from formflight.world.factory import build_core
 from formflight.world.model import REST_HEIGHT_M
-from formflight.world.vehicle_links import VehicleLinks
+from formflight.world.vehicle_links import VehicleLinks, lockstep_overlap
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 OFF_HEIGHT_M = 0.10  # "off" is taken only this close to the ground (see _World._may_cut)
@@ -80,6 +88,11 @@ class _World:
         self.rejects = Rejects(self.events, log)
         self.inbox = Inbox()
         self.lockstep = s.fleet.clock == "lockstep"
+        # Steps of a tick taken before its commands are in (those no command of this tick can reach yet), and
+        # whether the next tick is announced as soon as this one's commands are in (its states are older than
+        # the physics still to step): then all of the physics overlaps the agents (vehicle_links.Overlap).
+        self.steps_ahead, self.announce_early = lockstep_overlap(s, self.links)
+        self.may_cut = np.zeros(len(self.ids), bool)  # each vehicle's _may_cut at the tick last published
         # Its vehicles' commands and its virtual leaders' acks, by name (not cmd/*: issue 11).
         answers = [self.keys.cmd(r.id) if r.has_vehicle else self.keys.ack(f"agent/{r.id}") for r in s.robot]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in answers]
@@ -130,7 +143,7 @@ class _World:
                                   reason="no_vehicle")
                 continue
             v = self.gate.offer(msg.id, msg.session, msg.seq, msg.t_ns, msg.mode, now,
-                                self._may_cut(self.index[msg.id]) if msg.mode == "off" else False)
+                                bool(self.may_cut[self.index[msg.id]]) if msg.mode == "off" else False)
             if v.answered:
                 self.barrier.answer(agent_name(msg.id), msg.t_ns)
             if not v:
@@ -142,11 +155,12 @@ class _World:
             else:
                 self._apply(msg, t_ns)
 
-    def _may_cut(self, k: int) -> bool:
-        """Whether ``off`` may cut vehicle k's motors: on the ground, or within OFF_HEIGHT_M of resting
-        (the end of a landing, where an agent's landed phase may come a few cm early; a drop from there
-        is harmless). Anywhere higher, ``off`` would drop the vehicle."""
-        return bool(self.core.on_ground[k]) or float(self.core.truth()["p"][k, 2]) < REST_HEIGHT_M + OFF_HEIGHT_M
+    def _may_cut(self, z_m: np.ndarray) -> np.ndarray:
+        """Whether ``off`` may cut each vehicle's motors, from the truth's heights ``z_m`` (N,): on the ground,
+        or within OFF_HEIGHT_M of resting (the end of a landing, where an agent's landed phase may come a
+        few cm early; a drop from there is harmless). Anywhere higher, ``off`` would drop the vehicle.
+        Taken at the tick the command answers (publish), whatever the world has stepped since."""
+        return np.asarray(self.core.on_ground, bool) | (z_m < REST_HEIGHT_M + OFF_HEIGHT_M)
 
     def _apply(self, msg: Command, t_ns: int) -> None:
         k = self.index[msg.id]
@@ -157,36 +171,57 @@ class _World:
         else:
             self.core.set_rotor_command(k, np.zeros(4), t_ns)
 
-    def step_tick(self) -> None:
-        """Physics and firmware for one control period; with an impaired command link, commands are
-        applied at the 1 ms step they are delivered."""
+    def step_tick(self, steps: int | None = None) -> None:
+        """Physics and firmware for ``steps`` 1 ms steps (default: one control period); with an impaired
+        command link, commands are applied at the 1 ms step they are delivered."""
+        steps = self.steps_per_tick if steps is None else steps
         if self.links.cmd is None:
-            self.core.step(self.steps_per_tick)
+            self.core.step(steps)
             return
-        for _ in range(self.steps_per_tick):
+        for _ in range(steps):
             for msg in self.links.commands_due(self.core.t_ns):
                 self._apply(msg, self.core.t_ns)
             self.core.step(1)
 
-    def publish(self, tick: int, t_ns: int, epoch_ns: int) -> None:
-        self.last_published_ns = t_ns
-        self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
+    def publish(self, tick: int, t_ns: int, epoch_ns: int, announced: bool = False) -> None:
+        """Tick ``t_ns``'s clock, states and truths; ``announced``: its clock and states went out already
+        (:meth:`announce`), so this tick's mocap samples only join the state link."""
+        if not announced:
+            self.last_published_ns = t_ns
+            self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
         # Encoded from the sample's rows, not through N messages (issue 11: the world's publishing at 64).
         p, v, q, w = self.core.mocap_sample()
-        if self.links.state is not None:
-            states = self.links.deliver_states(t_ns, self.ids, p, v, q, w)
+        if announced:
+            self.links.submit_states(t_ns, self.ids, p, v, q, w)
         else:
-            states = State.encode_rows(self.ids, t_ns, p, v, q, w)
-        for i, b in zip(self.ids, states, strict=True):
-            self.pub_state[i].put(b)
+            if self.links.state is not None:
+                states = self.links.deliver_states(t_ns, self.ids, p, v, q, w)
+            else:
+                states = State.encode_rows(self.ids, t_ns, p, v, q, w)
+            for i, b in zip(self.ids, states, strict=True):
+                self.pub_state[i].put(b)
         # Truth after the states: the agents compute while the recorder's copy goes out.
         tr = self.core.truth()
+        self.may_cut = self._may_cut(tr["p"][:, 2])
         extras = self.core.plant.reports_extras
         opt = dict(air_mps=tr["air"], downwash_mps=tr["downwash"], rotor_radps=tr["rotor"]) if extras else None
         bat = tr["battery_v"] if extras and self.core.plant.battery is not None else None
         for i, b in zip(self.ids, Truth.encode_rows(self.ids, t_ns, tr["p"], tr["v"], tr["q"], tr["w"], tr["f"],
                                                     opt, bat), strict=True):
             self.pub_truth[i].put(b)
+
+    def announce(self, tick: int, t_ns: int, epoch_ns: int) -> bool:
+        """The next tick's clock and states before the physics gets there, when they cannot depend on it:
+        the state link delays every sample (``least_delay_ns`` > 0), so what it delivers at ``t_ns`` left
+        at a tick already stepped — once a sample of every robot has got through (before that an agent
+        sees the current sample). False when it cannot (then :meth:`publish` sends them at ``t_ns``)."""
+        if not self.announce_early or not self.links.all_delivered(self.ids):
+            return False
+        self.last_published_ns = t_ns
+        self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
+        for i, b in zip(self.ids, self.links.states_due(t_ns, self.ids), strict=True):
+            self.pub_state[i].put(b)
+        return True
 
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)
@@ -230,6 +265,7 @@ class _World:
         # The world's own figures at scale (issue 11, item 4): CPU of the physics + firmware steps and of
         # publishing the clock, states and truths (main thread, time.thread_time: waiting costs nothing).
         step_cpu = publish_cpu = 0.0
+        announced, announced_ticks = False, 0
         cpu0 = time.process_time()
         for tick in range(n_ticks + 1):
             if self.stop.is_set():
@@ -242,16 +278,29 @@ class _World:
                 lag = wall0 + t_ns * 1e-9 - time.perf_counter()
                 if lag > 0:
                     time.sleep(lag)
-            self._handle(t_ns)
+            if not announced:  # (announced: commands wait for the barrier, where "off" is judged at t_ns)
+                self._handle(t_ns)
             c0 = time.thread_time()
-            self.publish(tick, t_ns, epoch_ns)
+            self.publish(tick, t_ns, epoch_ns, announced)
             publish_cpu += time.thread_time() - c0
+            announced = False
             if tick == n_ticks:
                 break
+            ahead = 0
             if lockstep:
+                if self.steps_ahead:  # while the agents compute: steps none of their commands can reach
+                    c0 = time.thread_time()
+                    self.step_tick(self.steps_ahead)
+                    step_cpu += time.thread_time() - c0
+                    ahead = self.steps_ahead
                 self.wait_answers(t_ns)
+                if self.announce_early:  # the agents compute the next tick while the world steps to it
+                    c0 = time.thread_time()
+                    announced = self.announce(tick + 1, t_ns + self.tick_ns, epoch_ns)
+                    publish_cpu += time.thread_time() - c0
+                    announced_ticks += announced
             c0 = time.thread_time()
-            self.step_tick()
+            self.step_tick(self.steps_per_tick - ahead)
             c1 = time.thread_time()
             self._contacts(self.core.t_ns)
             step_cpu += c1 - c0
@@ -261,6 +310,7 @@ class _World:
                          silent_ticks={i: self.barrier.silent_ticks[n] for i, n in self.agent_names.items()},
                          vehicle_links=self.links.stats(), vehicles=len(self.ids), steps=n_ticks * self.steps_per_tick,
                          step_cpu_s=step_cpu, publish_cpu_s=publish_cpu, cpu_s=time.process_time() - cpu0,
+                         steps_ahead=self.steps_ahead, announced_ticks=announced_ticks,
                          step_us_per_vehicle=step_cpu * 1e6 / max(1, n_ticks * self.steps_per_tick * len(self.ids)))
         self.log.info("run end: %.1f s fleet time in %.2f s wall (RTF %.2f)", s.duration_s, wall,
                       s.duration_s / max(wall, 1e-9))
