@@ -86,6 +86,33 @@ def test_ctrl_c_stops_everything_and_finishes_the_log(children, tmp_path):
     assert counts["formflight/single/clock"] >= 100
 
 
+def test_cpu_placement_is_by_expected_load_when_the_world_overlaps_the_agents():
+    """Round robin while the world idles in the agents' phase; once it works then (fleet.lockstep_overlap with
+    the lab's links), its CPU carries fewer agents: at 16 robots 6 beside the world, 10 beside the recorder."""
+    from formflight.tools.launch import CpuPlacer, expected_load
+    from formflight.wire.scenario import DEFAULT_SCENARIO, load_scenario
+    from formflight.world.vehicle_links import lockstep_overlap
+
+    def agents_by_cpu(n: int, by_load: bool, hub: bool = False) -> tuple[dict[str, int], list[int]]:
+        p = CpuPlacer([0, 1], n, by_load)
+        fixed = {name: p.place(name) for name in (["router"] if hub else []) + ["world", "recorder"]}
+        agents = [p.place(f"agent{i}") for i in range(1, n + 1)]
+        return fixed, [agents.count(0), agents.count(1)]
+
+    assert agents_by_cpu(16, False) == ({"world": 0, "recorder": 1}, [8, 8])
+    assert agents_by_cpu(16, True) == ({"world": 0, "recorder": 1}, [6, 10])
+    assert agents_by_cpu(4, True) == ({"world": 0, "recorder": 1}, [1, 3])
+    fixed, agents = agents_by_cpu(64, True, hub=True)
+    assert fixed == {"router": 0, "world": 1, "recorder": 0} and agents == [33, 31]
+    assert expected_load("agent", 64) == 1.0 and expected_load("world", 16) == 3.0 + 0.12 * 16
+    on = load_scenario(DEFAULT_SCENARIO)
+    assert lockstep_overlap(on) == (8, True) and lockstep_overlap(on).on  # the lab's radio and state path
+    off = load_scenario(DEFAULT_SCENARIO, ["fleet.lockstep_overlap=false"])
+    assert not lockstep_overlap(off).on
+    assert not lockstep_overlap(load_scenario(DEFAULT_SCENARIO, ["world.preset=\"ideal\""])).on  # no links
+    assert not lockstep_overlap(load_scenario(DEFAULT_SCENARIO, ["fleet.clock=\"realtime\""])).on
+
+
 def test_cpu_pinning_is_for_a_lockstep_fleet_of_more_processes_than_cpus():
     from formflight.tools.launch import pinned_cpus
 

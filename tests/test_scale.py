@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formflight.tools.launch import expected_load
 from formflight.tools.metrics import formation_shape, pair_shape_error
 from formflight.tools.rundata import load_run
 from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
@@ -86,13 +87,18 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     procs = summ["processes"]
     assert all(procs[f"agent{r.id}"]["startup_s"] is not None and procs[f"agent{r.id}"]["rss_peak_mb"] > 10
                for r in scen.robot)
-    # More processes than CPUs in lockstep: each ran on one CPU (as the kernel had it), spread evenly.
+    # More processes than CPUs in lockstep: each ran on one CPU (as the kernel had it), spread by expected
+    # load (the world overlaps the agents: its CPU carries fewer of them), level within one agent.
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) > 1:
-        assert summ["cpu_pinning"] == cpus
+        assert summ["cpu_pinning"] == cpus and summ["cpu_placement"] == "by load"
         assert all(len(p["cpus"]) == 1 for p in procs.values()), procs
-        per_cpu = [sum(p["cpus"] == [c] for p in procs.values()) for c in cpus]
-        assert max(per_cpu) - min(per_cpu) <= 1, per_cpu
+        load = [sum(expected_load(name.rstrip("0123456789"), n) for name, p in procs.items() if p["cpus"] == [c])
+                for c in cpus]
+        assert max(load) - min(load) <= 1.0, load
+        world_cpu = procs["world"]["cpus"]
+        agents_by_cpu = [sum(p["cpus"] == [c] for name, p in procs.items() if name.startswith("agent")) for c in cpus]
+        assert agents_by_cpu[cpus.index(world_cpu[0])] < max(agents_by_cpu), agents_by_cpu
     return figures
 
 

@@ -43,7 +43,6 @@ import contextlib
 import dataclasses
 import errno
 import functools
-import itertools
 import json
 import os
 import shutil
@@ -64,9 +63,10 @@ from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoi
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
+from formflight.world.vehicle_links import lockstep_overlap
 
-__all__ = ["LaunchConfig", "PIN_MODES", "STAR_FROM_ROBOTS", "TOPOLOGIES", "launch", "pinned_cpus", "topology_of",
-           "write_json_atomic"]
+__all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "STAR_FROM_ROBOTS", "TOPOLOGIES", "expected_load", "launch",
+           "pinned_cpus", "topology_of", "write_json_atomic"]
 
 PIN_MODES = ("auto", "on", "off")
 TOPOLOGIES = ("auto", "peers", "router")
@@ -287,6 +287,36 @@ def pinned_cpus(mode: str, n_procs: int, lockstep: bool) -> list[int] | None:
     return cpus
 
 
+def expected_load(name: str, robots: int) -> float:
+    """A process's CPU in a lockstep flight of ``robots``, in agents (an agent is 1): fitted to the 4- and
+    16-robot runs of stop 23 and the 64-robot runs of stop 22 (docs/performance.md) — the world
+    3 + 0.12 N, the recorder 0.8 + 0.045 N, a router 0.065 N, netem 0.5 + 0.075 N, the view 1."""
+    n = float(robots)
+    return {"world": 3.0 + 0.12 * n, "recorder": 0.8 + 0.045 * n, "router": 0.065 * n,
+            "netem": 0.5 + 0.075 * n}.get(name, 1.0)
+
+
+class CpuPlacer:
+    """Which CPU each pinned process gets, in the order they start. Round robin — unless the world overlaps
+    its physics with the agents' tick (``world.vehicle_links.lockstep_overlap``): then it works while they
+    do, and its CPU must carry fewer of them, so each process goes to the CPU with the least expected load
+    so far (:func:`expected_load`; docs/decisions.md)."""
+
+    def __init__(self, cpus: Sequence[int], robots: int, by_load: bool) -> None:
+        self.cpus, self.robots, self.by_load = list(cpus), int(robots), bool(by_load)
+        self.load = dict.fromkeys(self.cpus, 0.0)
+        self._k = 0
+
+    def place(self, name: str) -> int:
+        if not self.by_load:
+            cpu = self.cpus[self._k % len(self.cpus)]
+            self._k += 1
+            return cpu
+        cpu = min(self.cpus, key=lambda c: (self.load[c], c))
+        self.load[cpu] += expected_load(name.split("/")[0].rstrip("0123456789"), self.robots)
+        return cpu
+
+
 def _child_setup(cpu: int | None) -> None:
     """Child side of fork, before exec: dies with the launcher; runs on ``cpu`` alone when pinned (its
     threads, Zenoh's among them, inherit it)."""
@@ -419,10 +449,10 @@ def launch(cfg: LaunchConfig) -> int:
     star = topology != "peers"
     n_procs = 2 + star + (scen.netem is not None) + cfg.view + len(scen.robot)
     cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
-    order = itertools.count()
+    placer = None if cpus is None else CpuPlacer(cpus, len(scen.robot), lockstep_overlap(scen).on)
 
     def spawn(name: str, args: list[str]) -> _Proc:
-        return _spawn(name, args, logs, env, None if cpus is None else cpus[next(order) % len(cpus)])
+        return _spawn(name, args, logs, env, None if placer is None else placer.place(name))
     try:
         secure = _Secure(out, scen, port, view=cfg.view) if cfg.secure else None
         if star:  # the hub first: every other process is its client
@@ -574,6 +604,7 @@ def launch(cfg: LaunchConfig) -> int:
               + " (their last lines are shown above when a process died)", file=sys.stderr)
     status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary,
                              {**_process_figures(procs, t_launch, t_first_tick), "cpu_pinning": cpus,
+                              "cpu_placement": placer and ("by load" if placer.by_load else "round robin"),
                               "topology": topology})
     if cfg.foxglove and status == 0 and (out / "run.mcap").exists():
         from formflight.tools.export import export_foxglove
