@@ -91,6 +91,7 @@ def fleet(tmp_path_factory):
         f.kids.kill_all()
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_fig5b_leader_median_on_the_16_s_trial(fleet):
     """Fig. 5b: the leader's median 3-D tracking error on the paper's course in 16 s. Measured 0.280 cm (the

@@ -15,6 +15,7 @@ import pytest
 from tests.conftest import ROOT
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_wheel_installs_one_namespace_and_flies_from_an_empty_directory(tmp_path):
     wheels = tmp_path / "wheels"
