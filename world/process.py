@@ -2,7 +2,7 @@
 lockstep — the fleet clock (DESIGN.md, Time).
 
 Lockstep tick k (period 1/control.rate_hz, 10 ms by default):
-  1. publish ``clock`` (t_k), ``truth/<i>`` and ``state/<i>`` (the mocap estimate);
+  1. publish ``clock`` (t_k), ``state/<i>`` (the mocap estimate) and ``truth/<i>``;
   2. wait until every live agent has answered t_k (``cmd/<i>`` stamped t_k, or ``ack/agent/<i>`` for a
      virtual leader with no vehicle) — an agent that does not answer within
      ``fleet.lockstep_timeout_s`` of wall time is silent for that tick (its vehicle keeps its last
