@@ -93,7 +93,7 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     if len(cpus) > 1:
         assert summ["cpu_pinning"] == cpus and summ["cpu_placement"] == "by load"
         assert all(len(p["cpus"]) == 1 for p in procs.values()), procs
-        load = [sum(expected_load(name.rstrip("0123456789"), n) for name, p in procs.items() if p["cpus"] == [c])
+        load = [sum(expected_load(name, n) for name, p in procs.items() if p["cpus"] == [c])
                 for c in cpus]
         assert max(load) - min(load) <= 1.0, load
         world_cpu = procs["world"]["cpus"]

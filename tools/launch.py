@@ -288,12 +288,13 @@ def pinned_cpus(mode: str, n_procs: int, lockstep: bool) -> list[int] | None:
 
 
 def expected_load(name: str, robots: int) -> float:
-    """A process's CPU in a lockstep flight of ``robots``, in agents (an agent is 1): fitted to the 4- and
-    16-robot runs of stop 23 and the 64-robot runs of stop 22 (docs/performance.md) — the world
-    3 + 0.12 N, the recorder 0.8 + 0.045 N, a router 0.065 N, netem 0.5 + 0.075 N, the view 1."""
+    """The CPU of the launcher's process ``name`` (``world``, ``agent12``, ...) in a lockstep flight of
+    ``robots``, in agents (an agent is 1): fitted to the 4- and 16-robot runs of stop 23 and the 64-robot
+    runs of stop 22 (docs/performance.md) — the world 3 + 0.12 N, the recorder 0.8 + 0.045 N, a router
+    0.065 N, netem 0.5 + 0.075 N, the view 1."""
     n = float(robots)
     return {"world": 3.0 + 0.12 * n, "recorder": 0.8 + 0.045 * n, "router": 0.065 * n,
-            "netem": 0.5 + 0.075 * n}.get(name, 1.0)
+            "netem": 0.5 + 0.075 * n}.get(name.rstrip("0123456789"), 1.0)
 
 
 class CpuPlacer:
@@ -313,7 +314,7 @@ class CpuPlacer:
             self._k += 1
             return cpu
         cpu = min(self.cpus, key=lambda c: (self.load[c], c))
-        self.load[cpu] += expected_load(name.split("/")[0].rstrip("0123456789"), self.robots)
+        self.load[cpu] += expected_load(name, self.robots)
         return cpu
 
 

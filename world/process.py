@@ -186,20 +186,14 @@ class _World:
     def publish(self, tick: int, t_ns: int, epoch_ns: int, announced: bool = False) -> None:
         """Tick ``t_ns``'s clock, states and truths; ``announced``: its clock and states went out already
         (:meth:`announce`), so this tick's mocap samples only join the state link."""
-        if not announced:
-            self.last_published_ns = t_ns
-            self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
         # Encoded from the sample's rows, not through N messages (issue 11: the world's publishing at 64).
         p, v, q, w = self.core.mocap_sample()
         if announced:
             self.links.submit_states(t_ns, self.ids, p, v, q, w)
+        elif self.links.state is not None:
+            self._put_clock_states(tick, t_ns, epoch_ns, self.links.deliver_states(t_ns, self.ids, p, v, q, w))
         else:
-            if self.links.state is not None:
-                states = self.links.deliver_states(t_ns, self.ids, p, v, q, w)
-            else:
-                states = State.encode_rows(self.ids, t_ns, p, v, q, w)
-            for i, b in zip(self.ids, states, strict=True):
-                self.pub_state[i].put(b)
+            self._put_clock_states(tick, t_ns, epoch_ns, State.encode_rows(self.ids, t_ns, p, v, q, w))
         # Truth after the states: the agents compute while the recorder's copy goes out.
         tr = self.core.truth()
         self.may_cut = self._may_cut(tr["p"][:, 2])
@@ -217,11 +211,15 @@ class _World:
         sees the current sample). False when it cannot (then :meth:`publish` sends them at ``t_ns``)."""
         if not self.announce_early or not self.links.all_delivered(self.ids):
             return False
+        self._put_clock_states(tick, t_ns, epoch_ns, self.links.states_due(t_ns, self.ids))
+        return True
+
+    def _put_clock_states(self, tick: int, t_ns: int, epoch_ns: int, states: list[bytes]) -> None:
+        """Tick ``t_ns`` announced: its clock, then every agent's state (in the order of ``self.ids``)."""
         self.last_published_ns = t_ns
         self.pub_clock.put(Clock(t_ns=t_ns, tick=tick, epoch_ns=epoch_ns).to_bytes())
-        for i, b in zip(self.ids, self.links.states_due(t_ns, self.ids), strict=True):
+        for i, b in zip(self.ids, states, strict=True):
             self.pub_state[i].put(b)
-        return True
 
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)

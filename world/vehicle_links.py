@@ -156,8 +156,7 @@ def lockstep_overlap(s: Scenario, links: VehicleLinks | None = None) -> Overlap:
     if s.fleet.clock != "lockstep" or not s.fleet.lockstep_overlap:
         return Overlap(0, False)
     links = links if links is not None else VehicleLinks.from_scenario(s, [r.id for r in s.vehicle_robots])
-    steps = int(round(1000 / s.control.rate_hz))
-    ahead = min(steps, -(-links.cmd.least_delay_ns() // _STEP_NS)) if links.cmd is not None else 0
+    ahead = min(s.tick_ns // _STEP_NS, -(-links.cmd.least_delay_ns() // _STEP_NS)) if links.cmd is not None else 0
     return Overlap(ahead, links.state is not None and links.state.least_delay_ns() > 0)
 
 
