@@ -196,6 +196,8 @@ class EventSink:
             self._pub = session.declare_publisher(keys.event(source), congestion_control=zenoh.CongestionControl.BLOCK)
         self.source, self.log = source, log
         self.emitted = 0
+        self.bad_answers = 0  # answers to the shutdown handshake not believed (confirm_recorded)
+        self._bad_reasons: set[str] = set()
         self._lock = threading.Lock()  # events come from the main thread and Zenoh's (Rejects)
 
     def emit(self, t_ns: int, kind: str, **details: Any) -> None:
@@ -216,25 +218,23 @@ class EventSink:
         ``timeout_s``. Returns ``"confirmed"``; ``"no recorder"`` when nobody answers at once (nothing
         records this fleet: nothing to wait for); ``"not counted"`` when the recorder's table of keys
         is full; ``"timed out"`` (logged as a warning: the record may miss this process's last events).
+        An answer that is not a ``Recorded`` for this key (an error reply, a malformed or foreign one) is
+        not believed: it is counted in ``bad_answers`` and logged with its replier and why, once per reason.
         """
         if self._session is None or not self.emitted:
             return "confirmed"
-        key = self._keys.recorded(self._keys.event(self.source))
+        counted = self._keys.event(self.source)
+        key = self._keys.recorded(counted)
         t0 = time.monotonic()
         deadline = t0 + timeout_s
         heard = 0
         while (left := deadline - time.monotonic()) > 0:
-            answered = False
+            answered = replied = False
             for reply in self._session.get(key, timeout=left):
-                ok = reply.ok
-                if ok is None:
-                    continue
-                data = ok.payload.to_bytes()
-                if precheck(Recorded.KIND, data) is not None:
-                    continue  # not an answer (too large, not a map): nothing to believe
-                try:
-                    rec = Recorded.from_bytes(data)
-                except WireError:
+                replied = True
+                rec, why = _recorded_answer(reply, counted)
+                if rec is None:
+                    self._bad_answer(key, reply, why)
                     continue
                 answered = True
                 if rec.received < 0:
@@ -245,12 +245,39 @@ class EventSink:
                 self.log.info("the recorder has all %d events (confirmed in %.0f ms)", self.emitted,
                               (time.monotonic() - t0) * 1e3)
                 return "confirmed"
-            if not answered and time.monotonic() < deadline - _CONFIRM_RETRY_S:
+            if not replied and not answered and time.monotonic() < deadline - _CONFIRM_RETRY_S:
                 return "no recorder"  # answered at once with nothing: no queryable anywhere
             time.sleep(_CONFIRM_RETRY_S)
-        self.log.warning("the recorder has %d of this process's %d events after %.1f s: the record may "
-                         "miss the last ones", heard, self.emitted, timeout_s)
+        self.log.warning("the recorder has %d of this process's %d events after %.1f s (%d answers not "
+                         "believed): the record may miss the last ones", heard, self.emitted, timeout_s,
+                         self.bad_answers)
         return "timed out"
+
+    def _bad_answer(self, key: str, reply: Any, why: str) -> None:
+        self.bad_answers += 1
+        seen = self._bad_reasons
+        if why not in seen and len(seen) < 16:  # once per reason, a bounded set: a liar cannot flood the log
+            seen.add(why)
+            self.log.warning("an answer on %s from %s dropped: %s", key, getattr(reply, "replier_id", None), why)
+
+
+def _recorded_answer(reply: Any, key: str) -> tuple[Recorded | None, str]:
+    """The :class:`Recorded` a reply counting the fleet key ``key`` carries, or None and why it is not believed."""
+    ok = reply.ok
+    if ok is None:
+        err = reply.err
+        text = bytes(err.payload.to_bytes()[:80]) if err is not None else b""
+        return None, f"an error reply ({text!r})"
+    data = ok.payload.to_bytes()
+    if (why := precheck(Recorded.KIND, data)) is not None:
+        return None, why
+    try:
+        rec = Recorded.from_bytes(data)
+    except WireError as e:
+        return None, str(e)
+    if rec.key != key:
+        return None, f"it counts {rec.key!r}, not {key!r}"
+    return rec, ""
 
 
 class Rejects:

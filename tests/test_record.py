@@ -56,9 +56,11 @@ def procs():
                 pass
 
 
-def _start_recorder(procs, fleet: str, out: Path, port: int, client: bool = False) -> subprocess.Popen:
-    """The recorder process listening on ``port`` as a peer, or (``client``) a client of a router there."""
-    where = ["--mode", "client", "--connect"] if client else ["--listen"]
+def _start_recorder(procs, fleet: str, out: Path, port: int, client: bool = False,
+                    connect: bool = False) -> subprocess.Popen:
+    """The recorder process listening on ``port`` as a peer, or (``client``) a client of a router there, or
+    (``connect``) a peer connecting to one there."""
+    where = ["--mode", "client", "--connect"] if client else ["--connect"] if connect else ["--listen"]
     cmd = [sys.executable, "-m", "formflight.tools.record", "--fleet", fleet, "--out", str(out),
            *where, loopback_endpoint(port)]
     p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -418,6 +420,51 @@ def test_the_shutdown_handshake_answers_counts_and_bounds_its_wait(tmp_path, pro
             assert 1.0 <= time.monotonic() - t0 < 3.0
         finally:
             rec.send_signal(signal.SIGCONT)
+
+
+
+@pytest.mark.timeout(60)
+def test_the_shutdown_handshake_drops_and_counts_answers_it_cannot_believe(tmp_path, procs, caplog):
+    """Bad input on the handshake: a queryable on ``recorded/**`` that answers garbage, a count of another
+    key, an error — none is believed (a liar must not end a process's wait early), each is counted in
+    ``bad_answers`` and logged once per reason; the real recorder's answer beside them still confirms."""
+    fleet, port = "t-hs3", free_tcp_port()
+    keys = Keys(fleet)
+    log = logging.getLogger("t-hs3")
+    answers = iter([b"\x93\x01\x02\x03", Recorded(key=keys.event("agent/1"), received=99).to_bytes(), None] * 100)
+
+    def liar(query) -> None:
+        data = next(answers)
+        if data is None:
+            query.reply_err(b"no such thing")
+        else:
+            query.reply(query.key_expr, data)
+
+    with open_session(Endpoints(listen=(loopback_endpoint(port),))) as s, \
+            open_session(Endpoints(connect=(loopback_endpoint(port),))) as other:
+        q = other.declare_queryable(keys.recorded(keys.prefix + "/**"), liar)
+        try:  # readiness: the liar's queryable has reached the asking session
+            assert _poll(lambda: list(s.get(keys.recorded(keys.event("x")), timeout=1.0)) != [], 10, "the liar")
+            sink = EventSink(s, keys, "agent/5", log)
+            sink.emit(0, "agent_end")
+            with caplog.at_level(logging.WARNING, logger="t-hs3"):
+                assert sink.confirm_recorded(timeout_s=1.0) == "timed out"
+            assert sink.bad_answers >= 3
+            dropped = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
+            assert len(dropped) == 3, dropped  # once per reason, however many answers
+            assert any("not a MessagePack map" in m for m in dropped)
+            assert any("agent/1" in m and "agent/5" in m for m in dropped)
+            assert any("error reply" in m for m in dropped)
+            rec = _start_recorder(procs, fleet, tmp_path / "run.mcap", port, connect=True)
+            wait_alive(s, fleet, ["recorder"], 30)
+            late = EventSink(s, keys, "agent/6", log)
+            late.emit(0, "agent_end")
+            assert late.confirm_recorded(timeout_s=10.0) == "confirmed"
+            assert late.bad_answers >= 1  # the liar answered beside the recorder, and was not believed
+        finally:
+            q.undeclare()
+    rec.send_signal(signal.SIGTERM)
+    assert rec.wait(timeout=20) == 0
 
 
 # ---------------------------------------------------------------- MCAP reading
