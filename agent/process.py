@@ -11,7 +11,8 @@ a neighbour once a slot, not every tick). So the same seed gives the same run ho
 is. In realtime the agent acts on each state as it comes, and sends no done marker.
 
 What it believes (docs/security.md): fleet time only from the world's clock
-(:class:`~formflight.shell.lockstep.FleetClock`: monotonic, bounded steps, never past the run's end);
+(:class:`~formflight.shell.lockstep.FleetClock`: monotonic, bounded steps, never past the run's end) — in
+lockstep, for a robot with a vehicle, from its own state, which stamps the tick, checked the same way;
 a state only for a tick that clock announced, once, never older than the last tick acted on
 (:class:`~formflight.shell.lockstep.StateGate`); a neighbour plan only if
 :class:`~formflight.shell.guard.PlanGuard` finds it plausible — every refusal is counted with its
@@ -127,8 +128,12 @@ class _Agent:
         # time of the formation's schedule, and nothing whose rate grows with the fleet.
         self.hears = s.listening()[self.id]
         has_vehicle = {r.id: r.has_vehicle for r in s.robot}
-        subs = [self.keys.clock, self.keys.formation_change] + ([self.keys.state(self.id)] if self.core.has_vehicle
-                                                                 else [])
+        # In lockstep a robot with a vehicle reads fleet time from its own state, stamped with the tick the world
+        # publishes it for right after that tick's clock: one 100 Hz stream fewer (issue 11; docs/wire.md).
+        self.clock_from_state = self.lockstep and self.core.has_vehicle
+        self._own_state = self.keys.state(self.id)
+        subs = ([] if self.clock_from_state else [self.keys.clock]) + [self.keys.formation_change] + (
+            [self.keys.state(self.id)] if self.core.has_vehicle else [])
         if self.via_netem:
             subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
                                                                             else [])
@@ -181,11 +186,19 @@ class _Agent:
         ref = max(self.clock.t_ns, self.now_ns, 0)
         if not self.lockstep and self.clock.epoch_ns is not None:
             ref = max(ref, rec.wall_ns - self.clock.epoch_ns)  # realtime: fleet time is the wall clock
-        msg = decode(rec, self.rejects, now_ns=None if is_clock else ref, tolerance_ns=self.tolerance_ns)
+        # A clock is checked by the fleet clock, not against itself; so is the own state that stands for it.
+        as_clock = is_clock or (self.clock_from_state and rec.key == self._own_state)
+        msg = decode(rec, self.rejects, now_ns=None if as_clock else ref, tolerance_ns=self.tolerance_ns)
         if msg is None:
             return
         pk = parse_key(rec.key)
         if isinstance(msg, State):
+            if self.clock_from_state and msg.t_ns > self.clock.t_ns:  # the tick it announces, checked as a clock
+                v = self.clock.offer(msg.t_ns, msg.t_ns // self.core.tick_ns, 0, rec.wall_ns)
+                if not v:
+                    self.rejects.refuse(self.now_ns, rec.key, v)
+                    return
+                self.clock_ns = self.clock.t_ns
             v = self.states.offer(msg.t_ns, StateEstimate(msg.t_ns, msg.p, msg.v, msg.q, msg.w,
                                                             measured_ns=msg.measured_ns), self.clock.t_ns)
             if not v:

@@ -223,6 +223,8 @@ class EventSink:
         """
         if self._session is None or not self.emitted:
             return "confirmed"
+        import zenoh
+
         counted = self._keys.event(self.source)
         key = self._keys.recorded(counted)
         t0 = time.monotonic()
@@ -230,7 +232,10 @@ class EventSink:
         heard = 0
         while (left := deadline - time.monotonic()) > 0:
             answered = replied = False
-            for reply in self._session.get(key, timeout=left):
+            # Every queryable on the key, every reply: a liar's answer must not hide the recorder's (the default
+            # target asks the best-matching one, the default consolidation keeps one reply per key).
+            for reply in self._session.get(key, timeout=left, target=zenoh.QueryTarget.ALL,
+                                           consolidation=zenoh.ConsolidationMode.NONE):
                 replied = True
                 rec, why = _recorded_answer(reply, counted)
                 if rec is None:

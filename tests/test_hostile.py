@@ -234,8 +234,8 @@ def _final(run, kind: str, source: str) -> dict:
 def _receivers(suffix: str) -> list[str]:
     pk = parse_key(f"formflight/f/{suffix}")
     k = pk.kind
-    if k == "clock":
-        return ["agent/1", "agent/2", "agent/3", "agent/4", "netem"]
+    if k == "clock":  # in lockstep a robot with a vehicle reads fleet time from its own state (docs/wire.md)
+        return ["netem"]
     if k == "state":
         return [f"agent/{pk.sender}"]
     if k == "cmd" or (k == "ack" and pk.source.startswith("agent/")):
@@ -370,9 +370,10 @@ def test_a_hostile_publisher_does_not_take_the_fleet_down(children, tmp_path):
         assert {"jump", "speed", "starts_late"} <= set(pr), (who, pr)
     assert _final(run, "agent_end", "agent/2")["refused"].get("stale", 0) >= 1  # the state stamped t = 0
     assert _final(run, "agent_end", "agent/2")["refused"].get("future", 0) >= 1  # and 5 s ahead
-    for who in ("netem", "agent/1", "agent/2", "agent/3", "agent/4"):  # clocks at 2^63 and 4.9 s ahead
-        end = _final(run, "netem_end" if who == "netem" else "agent_end", who)
-        assert {"inconsistent", "beyond_end", "jump"} <= set(end["refused"]), (who, end["refused"])
+    # clocks at 2^63 and 4.9 s ahead: refused by netem; the agents do not listen to the clock in lockstep
+    assert {"inconsistent", "beyond_end", "jump"} <= set(_final(run, "netem_end", "netem")["refused"])
+    for i in scen.robot_ids:
+        assert "formflight/formation/clock" not in dropped[f"agent/{i}"], dropped[f"agent/{i}"]
     # repeated refusals of robot 3's plans at robot 2: weight 0 as for a failure, then back
     ev2 = [(e["kind"], e["details"].get("neighbour")) for e in run.events if e["source"] == "agent/2"
            and e["kind"].startswith("neighbour_")]
