@@ -5,9 +5,9 @@ the plan, events, status and command the core returns.
 Lockstep inputs of tick k (t_k): ``state/<me>`` stamped t_k (or ``clock`` for a virtual leader); and,
 for a follower, every neighbour plan sent before t_k: via netem, netem's ``ack/netem`` for t_k
 (netem publishes it after its deliveries for t_k, on the same path); listening directly, each live
-neighbour's done marker ``done/<j>`` for the last radio slot before t_k (plans go out only in slots,
-``Scenario.plan_slot_ns``, and a robot publishes the marker after its plan of the slot: so it waits for
-a neighbour once a slot, not every tick). So the same seed gives the same run however busy the machine
+neighbour's end of the last radio slot before t_k — its plan of the slot, or its done marker ``done/<j>``
+in a slot without one (plans go out only in slots, ``Scenario.plan_slot_ns``: so it waits for a neighbour
+once a slot, not every tick). So the same seed gives the same run however busy the machine
 is. In realtime the agent acts on each state as it comes, and sends no done marker.
 
 What it believes (docs/security.md): fleet time only from the world's clock
@@ -119,11 +119,14 @@ class _Agent:
         self.events = EventSink(session, self.keys, f"agent/{self.id}", log)
         self.rejects = Rejects(self.events, log)
         self.lockstep = s.fleet.clock == "lockstep"
-        # A robot with a vehicle acts on its state: the clock before it and plans before their senders'
-        # done markers are read when the state or a marker wakes the loop (shell.runtime.Inbox).
-        self.inbox = Inbox(quiet={"clock", "plan", "rx"} if self.core.has_vehicle else {"plan", "rx"})
         listen = s.formation.listen if s.formation is not None else "auto"
         self.via_netem = (listen == "netem") or (listen == "auto" and s.netem is not None)
+        # A robot with a vehicle acts on its state: what comes before it is read when the state or a slot's
+        # end wakes the loop (shell.runtime.Inbox). Heard directly in lockstep, a neighbour's plan ends its
+        # slot (it is its sender's done marker too), so it wakes the loop.
+        self.plans_close_slots = self.lockstep and not self.via_netem
+        self.inbox = Inbox(quiet=({"clock", "rx"} if self.core.has_vehicle else {"rx"})
+                           | (set() if self.plans_close_slots else {"plan"}))
         # Traffic that follows the graph (issue 11): exactly the keys of the robots this one hears at some
         # time of the formation's schedule, and nothing whose rate grows with the fleet.
         self.hears = s.listening()[self.id]
@@ -217,14 +220,22 @@ class _Agent:
         elif isinstance(msg, Plan):
             if msg.id != self.id:
                 self.gate.hold((rec.key, msg), msg.t_ns, msg.id)
+            if self.plans_close_slots:
+                self._slot_closed(rec.key, agent_name(pk.sender), msg.t_ns, ref)
         elif isinstance(msg, Clock) and pk.kind in ("ack", "done"):
-            who = pk.source if pk.kind == "ack" else agent_name(pk.sender)
-            if not self.inputs.answer(who, msg.t_ns, horizon_ns=ref + self.tolerance_ns):
-                self.rejects.drop(self.now_ns, rec.key, f"{pk.kind}.t_ns {msg.t_ns} of {who} is ahead of the fleet "
-                                                        "clock", reason="marker_ahead")
+            self._slot_closed(rec.key, pk.source if pk.kind == "ack" else agent_name(pk.sender), msg.t_ns, ref)
         elif isinstance(msg, FormationChangeRequest):  # checked against the schedule by the core
             self.core.on_formation_change(FormationChange(msg.t_s, msg.transition_s, msg.shape, msg.confidence,
                                                           msg.graph), max(self.now_ns, self.clock_ns), msg.id)
+
+    def _slot_closed(self, key: str, who: str, t_ns: int, ref: int) -> None:
+        """``who`` (a neighbour, or netem) has sent everything it sends up to ``t_ns``: its done marker, its
+        slot's plan, or netem's ack. One far ahead of the fleet clock is refused (it would stop the
+        barrier from ever waiting for ``who`` again)."""
+        if not self.inputs.answer(who, t_ns, horizon_ns=ref + self.tolerance_ns):
+            kind = parse_key(key).kind
+            self.rejects.drop(self.now_ns, key, f"{kind}.t_ns {t_ns} of {who} is ahead of the fleet clock",
+                              reason="marker_ahead")
 
     def _clock_offset(self, t_ns: int, wall_ns: int) -> None:
         """Realtime: this host's fleet time at arrival minus the world's stamp — clock offset plus
@@ -310,7 +321,9 @@ class _Agent:
             self.pub_plan.put(Plan.from_polynomial(self.id, self.core.plan_seq, t_ns,
                                                    "leader" if self.core.is_leader else "follower",
                                                    out.plan, session=self.session_id).to_bytes())
-        if out.slot and self.lockstep:  # after the slot's plan: a neighbour waiting for it may go on
+        # A slot's plan is its sender's done marker too (a neighbour waiting for it may go on); a slot without
+        # one (a leader between re-sends, a robot off the radio) is closed by done/<i>.
+        if out.slot and self.lockstep and out.plan is None:
             self.pub_done.put(Clock(t_ns=t_ns, tick=t_ns // self.core.tick_ns).to_bytes())
         for kind, details in out.events:
             self.events.emit(t_ns, kind, **details)

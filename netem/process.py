@@ -7,12 +7,13 @@ link model's decision (success probability ρ, latency, jitter, bandwidth, outag
 Lockstep (``fleet.clock = "lockstep"``; deterministic — the same seed delivers the same messages at
 the same ticks). On ``clock`` t_k (period 1/control.rate_hz):
 
-1. wait until the done marker ``done/<i>`` for the last radio slot before t_k (plans go out only in
-   slots, ``Scenario.plan_slot_ns``: so once a slot) is in from every live agent whose plans somebody
+1. wait until the end of the last radio slot before t_k — the slot's plan, or the done marker
+   ``done/<i>`` of a slot without one (plans go out only in slots, ``Scenario.plan_slot_ns``: so once a
+   slot) — is in from every live agent whose plans somebody
    takes (``Scenario.listening``: netem
    subscribes to those robots' plans and markers only, and forwards along the graph's edges). Zenoh
    keeps order per publisher session along one
-   path and every agent publishes its plan before its done marker, so netem then holds every plan
+   path and a slot's plan or marker is the last an agent sends in it, so netem then holds every plan
    sent before t_k. A dead agent (liveliness ``alive/agent/<i>`` gone) is not waited for; after
    ``fleet.lockstep_timeout_s`` of wall time netem goes on and emits ``netem_barrier_timeout``;
 2. apply run-time config changes that are due (``netem/config``), then submit to the model every
@@ -200,8 +201,8 @@ class _Netem:
         self.stats_ns = int(round(cfg.stats_period_s * _NS_PER_S))
         self.events = EventSink(session, self.keys, "netem", log)
         self.rejects = Rejects(self.events, log)
-        # In lockstep a plan is only held until its sender's done marker, which wakes the loop.
-        self.inbox = Inbox(quiet={"plan"} if self.lockstep else frozenset())
+        # In lockstep a plan ends its sender's slot as its done marker does (docs/wire.md): both wake the loop.
+        self.inbox = Inbox()
         # Traffic that follows the graph (issue 11): netem takes the plans (and, in lockstep, the done
         # markers) of the robots somebody hears, and forwards them along the edges of the graph only.
         listening = s.listening()
@@ -280,10 +281,10 @@ class _Netem:
         horizon = ref + self.tolerance_ns if self.clock.started else None
         if isinstance(msg, Plan):
             self._on_plan(rec, msg)
-        elif pk.kind == "done":
+        if self.lockstep and (pk.kind == "done" or isinstance(msg, Plan)):  # a slot's plan ends it as its marker does
             if not self.barrier.answer(agent_name(pk.sender), msg.t_ns, horizon_ns=horizon):
-                self.rejects.drop(self.now_ns, rec.key, f"done.t_ns {msg.t_ns} of agent {pk.sender} is ahead of the "
-                                                        "fleet clock", reason="marker_ahead")
+                self.rejects.drop(self.now_ns, rec.key, f"{pk.kind}.t_ns {msg.t_ns} of agent {pk.sender} is ahead of "
+                                                        "the fleet clock", reason="marker_ahead")
 
     def _on_plan(self, rec: Received, plan: Plan) -> None:
         if plan.id not in self.ids:

@@ -175,15 +175,15 @@ def test_barrier_held_plans_byte_identity_rejects_and_config(children, tmp_path)
         assert [RX.search(k).groups() for k, _ in rx] == [("2", "1"), ("3", "1"), ("4", "1"),
                                                          ("1", "2"), ("3", "2"), ("4", "2")]
 
-        # barrier: robot 3's done marker for t_1 is missing, so tick 2 waits for it
+        # barrier: robot 3's end of slot t_1 is missing, so tick 2 waits for it; its plan of the slot ends it, as
+        # a done marker would (docs/wire.md: a robot sends done/<i> only in a slot without a plan)
         p3 = _plan(3, 1, TICK).to_bytes()
-        pub[keys.plan(3)].put(p3)
         done(1, robots=(1, 2, 4))
         n = len(tap)
         clock(2)
-        assert not tap.wait_for(_is_ack(2 * TICK), 1.0), "netem acked tick 2 without robot 3's done marker"
+        assert not tap.wait_for(_is_ack(2 * TICK), 1.0), "netem acked tick 2 without robot 3's end of slot"
         assert all("/rx/" not in k for k, _ in tap.since(n))
-        done(1, robots=(3,))
+        pub[keys.plan(3)].put(p3)
         assert tap.wait_for(_is_ack(2 * TICK), 10)
         got = tap.since(n)
         assert sorted((k, p) for k, p in got if "/rx/" in k) == sorted((keys.rx_plan(j, 3), p3) for j in (1, 2, 4))

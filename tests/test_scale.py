@@ -49,7 +49,7 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
     assert 0 < rec["cpu_s"] < rec["wall_s"] * os.cpu_count()  # its CPU, every thread (figures: bench scale)
-    # Plans go out in the radio's slots only, each slot closed by the robot's done marker (docs/wire.md); no
+    # Plans go out in the radio's slots only, each slot closed by the robot's plan or done marker (docs/wire.md); no
     # follower's busiest second exceeds the paper's 57.6 kbps radio (54.3 measured at N = 16), nor the leader's
     # mean over the track (56.2); the leader's busiest second on this fast 5 s course is over it (74.3 kbps:
     # 0.93 kB windows of a short course at 10 Hz; leader.radio_kbps = 57.6 keeps it within, at a cost under loss:
@@ -59,7 +59,10 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     for r in scen.robot:
         sent = np.asarray(run.plan_bytes_t[r.id], dtype=np.int64)
         assert sent.size and not np.any(sent % slot), (r.id, sorted(set((sent % slot).tolist())))
-        assert summ["messages_per_key"][f"formflight/{scen.fleet.name}/done/{r.id}"] == slots, r.id
+        # every slot closed once: by the robot's plan of the slot, or its done marker when it sends none
+        per_key = summ["messages_per_key"]
+        closed = per_key.get(f"formflight/{scen.fleet.name}/done/{r.id}", 0) + sent.size
+        assert closed == slots and per_key[f"formflight/{scen.fleet.name}/plan/{r.id}"] == sent.size, (r.id, closed)
         radio = summ["robots"][str(r.id)]
         if r.role == "follower":
             assert radio["radio_kbps_peak_1s"] <= 57.6, (r.id, radio)
