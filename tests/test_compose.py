@@ -95,6 +95,7 @@ def test_every_service_command_is_a_real_invocation(service):
             assert flag in r.stdout, f"{service}: formflight {cmd[1]} has no {flag}"
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(300)
 def test_services_started_in_reverse_order_still_fly(children, tmp_path):
     port = free_tcp_port()

@@ -341,6 +341,7 @@ def test_single_with_a_heavier_vehicle():
     assert np.median(err[1]) < 0.0036 and np.percentile(err[1], 95) < 0.0072
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 def test_measured_delay_margin():
     """Unmodelled command delay (the predictor told 0 ms): 70 ms still flies (p95 0.44 cm), 80 ms does not
     (p95 18 cm and growing; 74 ms rings at p95 2.2 cm) — the analysis says 66 ms (x, y) and 71 ms (z)."""

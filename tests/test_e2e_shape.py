@@ -128,6 +128,7 @@ def test_swap_sides_with_a_third_in_the_crossing(children, tmp_path):
     assert len(claims) == 2 and all(line.rstrip().endswith("| holds |") for line in claims), claims
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(400)
 def test_run_time_change_under_loss(children, tmp_path):
     """ρ = 0.4 on every robot-to-robot link; the change comes at run time on formation/change (an operator),

@@ -41,6 +41,7 @@ def _independent_leader_median(mcap, fleet: str, t0_ns: int, t1_ns: int) -> floa
     return float(np.median(errs))
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(240)
 def test_experiment_and_report_on_a_short_real_run(children, tmp_path):
     exp = tmp_path / "short.toml"
