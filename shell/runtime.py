@@ -231,7 +231,7 @@ class EventSink:
         deadline = t0 + timeout_s
         heard = 0
         while (left := deadline - time.monotonic()) > 0:
-            answered = replied = False
+            replied = False
             # Every queryable on the key, every reply: a liar's answer must not hide the recorder's (the default
             # target asks the best-matching one, the default consolidation keeps one reply per key).
             for reply in self._session.get(key, timeout=left, target=zenoh.QueryTarget.ALL,
@@ -241,7 +241,6 @@ class EventSink:
                 if rec is None:
                     self._bad_answer(key, reply, why)
                     continue
-                answered = True
                 if rec.received < 0:
                     self.log.info("the recorder does not count %s (its key table is full)", key)
                     return "not counted"
@@ -250,7 +249,7 @@ class EventSink:
                 self.log.info("the recorder has all %d events (confirmed in %.0f ms)", self.emitted,
                               (time.monotonic() - t0) * 1e3)
                 return "confirmed"
-            if not replied and not answered and time.monotonic() < deadline - _CONFIRM_RETRY_S:
+            if not replied and time.monotonic() < deadline - _CONFIRM_RETRY_S:
                 return "no recorder"  # answered at once with nothing: no queryable anywhere
             time.sleep(_CONFIRM_RETRY_S)
         self.log.warning("the recorder has %d of this process's %d events after %.1f s (%d answers not "

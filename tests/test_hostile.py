@@ -369,7 +369,9 @@ def test_a_hostile_publisher_does_not_take_the_fleet_down(children, tmp_path):
         pr = end["plans_refused"].get("1", {})
         assert {"jump", "speed", "starts_late"} <= set(pr), (who, pr)
     assert _final(run, "agent_end", "agent/2")["refused"].get("stale", 0) >= 1  # the state stamped t = 0
-    assert _final(run, "agent_end", "agent/2")["refused"].get("future", 0) >= 1  # and 5 s ahead
+    # the state 5 s ahead is refused by agent/2's fleet clock (it reads the tick from its state in lockstep: a jump,
+    # counted on state/2 above); what it refuses as stamped in the future is the rest of the probe list's
+    assert _final(run, "agent_end", "agent/2")["refused"].get("future", 0) >= 1
     # clocks at 2^63 and 4.9 s ahead: refused by netem; the agents do not listen to the clock in lockstep
     assert {"inconsistent", "beyond_end", "jump"} <= set(_final(run, "netem_end", "netem")["refused"])
     for i in scen.robot_ids:

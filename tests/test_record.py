@@ -422,7 +422,6 @@ def test_the_shutdown_handshake_answers_counts_and_bounds_its_wait(tmp_path, pro
             rec.send_signal(signal.SIGCONT)
 
 
-
 @pytest.mark.timeout(60)
 def test_the_shutdown_handshake_drops_and_counts_answers_it_cannot_believe(tmp_path, procs, caplog):
     """Bad input on the handshake: a queryable on ``recorded/**`` that answers garbage, a count of another
