@@ -325,6 +325,7 @@ def test_single_baseline_is_not_worse():
     assert np.median(err[1]) < 0.0042 and np.percentile(err[1], 95) < 0.0095
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 def test_single_with_latency_and_command_loss():
     """Lab plant + 40 ms (+0-5 ms) state latency, 10 ms command delay, 10 % command loss: median 0.35 cm,
     p95 0.77 cm measured (issue target ≤ 3 cm; 33.5 cm before). Without the predictor: 2.19 cm."""

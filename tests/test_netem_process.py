@@ -345,6 +345,7 @@ def test_formation_at_rho_04_delivers_04_per_link_and_keeps_its_shape(children, 
     assert rms < 0.055
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(240)
 def test_runtime_change_to_rho_0_stops_delivery_and_followers_go_on(children, tmp_path):
     sets = ["netem.success_prob=1.0", "leader.duration_s=6", "fleet.duration_s=8"]
