@@ -136,7 +136,7 @@ class _Agent:
         self.clock_from_state = self.lockstep and self.core.has_vehicle
         self._own_state = self.keys.state(self.id)
         subs = ([] if self.clock_from_state else [self.keys.clock]) + [self.keys.formation_change] + (
-            [self.keys.state(self.id)] if self.core.has_vehicle else [])
+            [self._own_state] if self.core.has_vehicle else [])
         if self.via_netem:
             subs += [self.keys.rx_plan(self.id, j) for j in self.hears] + ([self.keys.ack("netem")] if self.hears
                                                                             else [])
@@ -221,19 +221,18 @@ class _Agent:
             if msg.id != self.id:
                 self.gate.hold((rec.key, msg), msg.t_ns, msg.id)
             if self.plans_close_slots:
-                self._slot_closed(rec.key, agent_name(pk.sender), msg.t_ns, ref)
+                self._slot_closed(rec.key, pk.kind, agent_name(pk.sender), msg.t_ns, ref)
         elif isinstance(msg, Clock) and pk.kind in ("ack", "done"):
-            self._slot_closed(rec.key, pk.source if pk.kind == "ack" else agent_name(pk.sender), msg.t_ns, ref)
+            self._slot_closed(rec.key, pk.kind, pk.source if pk.kind == "ack" else agent_name(pk.sender), msg.t_ns, ref)
         elif isinstance(msg, FormationChangeRequest):  # checked against the schedule by the core
             self.core.on_formation_change(FormationChange(msg.t_s, msg.transition_s, msg.shape, msg.confidence,
                                                           msg.graph), max(self.now_ns, self.clock_ns), msg.id)
 
-    def _slot_closed(self, key: str, who: str, t_ns: int, ref: int) -> None:
+    def _slot_closed(self, key: str, kind: str, who: str, t_ns: int, ref: int) -> None:
         """``who`` (a neighbour, or netem) has sent everything it sends up to ``t_ns``: its done marker, its
         slot's plan, or netem's ack. One far ahead of the fleet clock is refused (it would stop the
         barrier from ever waiting for ``who`` again)."""
         if not self.inputs.answer(who, t_ns, horizon_ns=ref + self.tolerance_ns):
-            kind = parse_key(key).kind
             self.rejects.drop(self.now_ns, key, f"{kind}.t_ns {t_ns} of {who} is ahead of the fleet clock",
                               reason="marker_ahead")
 

@@ -262,7 +262,7 @@ class EventSink:
         seen = self._bad_reasons
         if why not in seen and len(seen) < 16:  # once per reason, a bounded set: a liar cannot flood the log
             seen.add(why)
-            self.log.warning("an answer on %s from %s dropped: %s", key, getattr(reply, "replier_id", None), why)
+            self.log.warning("an answer on %s from %s dropped: %s", key, reply.replier_id, why)
 
 
 def _recorded_answer(reply: Any, key: str) -> tuple[Recorded | None, str]:
