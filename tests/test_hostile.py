@@ -484,6 +484,9 @@ def _chaos(children, tmp_path, seed: int, sets=()) -> None:
     # Realtime is left to the scheduler: no process pinned (each may run on every CPU the launcher may).
     assert summ["cpu_pinning"] is None
     assert all(p["cpus"] in (sorted(os.sched_getaffinity(0)), None) for p in summ["processes"].values())
+    # ... but the agents yield the CPU to the world, which keeps the wall clock (docs/decisions.md).
+    assert {summ["processes"][f"agent{r.id}"]["nice"] for r in scen.robot} == {19}
+    assert summ["processes"]["world"]["nice"] < 19 and summ["world"]["lag_max_ms"] >= 0.0
     run = load_run(out)
     t = run.truth_t[victim]
     z = run.truth_p[victim][:, 2]

@@ -126,3 +126,15 @@ def test_cpu_pinning_is_for_a_lockstep_fleet_of_more_processes_than_cpus():
     assert pinned_cpus("off", many, lockstep=True) is None
     with pytest.raises(ValueError, match="pin_cpus 'always': one of auto, on, off"):
         pinned_cpus("always", many, lockstep=True)
+
+
+def test_the_agents_yield_to_the_world_in_realtime_only():
+    """The agents' niceness: 19 in realtime (the world keeps the wall clock on a loaded host), 0 in lockstep
+    (the world waits for each agent: none may be starved), or as asked; anything else refused by name."""
+    from formflight.tools.launch import REALTIME_AGENT_NICE, agent_nice
+
+    assert agent_nice(None, lockstep=True) == 0 and agent_nice(None, lockstep=False) == REALTIME_AGENT_NICE == 19
+    assert agent_nice(5, lockstep=True) == 5 and agent_nice(0, lockstep=False) == 0
+    for bad in (-1, 20):
+        with pytest.raises(ValueError, match="agent_nice"):
+            agent_nice(bad, lockstep=False)

@@ -21,6 +21,9 @@ from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
 from formflight.wire.scenario import load_scenario
 
 _NS = 1_000_000_000
+# Realtime is not repeatable to the digit: worst graph edge RMS 1.02 cm measured (this VM, quiet); bound 3 cm,
+# room for a loaded CI host (the realtime chaos test saw 6.5 cm at a load average of 10 for the 4-robot formation).
+SHAPE_RT8_BOUND_M = 0.03
 # A short run: takeoff at 0.2 s (1.5 s), goto 0.5 s, the paper's course in 5 s from 2.5 s, the run ends at its end.
 _SHORT = ["schedule.takeoff_at_s=0.2", "schedule.takeoff_s=1.5", "schedule.goto_s=0.5", "leader.start_s=2.5",
           "fleet.duration_s=7.5"]
@@ -86,10 +89,11 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
                                                     if r.role == role) for role in ("leader", "follower")}}
     print(f"{n} robots: shape error RMS worst {worst[w] * 100:.2f} cm (pair {w}); {figures}", file=sys.stderr)
     assert worst[w] < shape_bound_m, (w, worst[w])
-    # The launcher saw every process ready and measured it.
+    # The launcher saw every process ready and measured it; in lockstep the agents run at the world's priority.
     procs = summ["processes"]
     assert all(procs[f"agent{r.id}"]["startup_s"] is not None and procs[f"agent{r.id}"]["rss_peak_mb"] > 10
                for r in scen.robot)
+    assert {procs[f"agent{r.id}"]["nice"] for r in scen.robot} == {procs["world"]["nice"]}
     # More processes than CPUs in lockstep: each ran on one CPU (as the kernel had it), spread by expected
     # load (the world overlaps the agents: its CPU carries fewer of them), level within one agent.
     cpus = sorted(os.sched_getaffinity(0))
@@ -145,6 +149,35 @@ def test_four_robots_fly_a_grid_through_one_plain_router(children, tmp_path):
     assert 0 < summ["processes"]["router"]["cpu_s"] < summ["wall_time_s"] * os.cpu_count()
     assert "router listening on tcp/127.0.0.1" in (tmp_path / "run" / "logs" / "router.log").read_text()
     _check_handshake(tmp_path / "run", run, ["world", *(f"agent/{r.id}" for r in scen.robot)])
+
+
+@pytest.mark.timeout(180)
+def test_eight_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
+    """Realtime on a loaded host: 8 robots want ~1.6 of this VM's 2 cores. The launcher runs the agents at
+    niceness 19 (their sessions' autogroups too), so the world — the fleet's wall clock — is never starved:
+    its ticks begin within three ticks of the wall clock, no agent ever refuses or doubts its clock, and the
+    formation flies. At the agents' niceness 0 the same fleet (8 s course) put the world 71 and 1 008 ms
+    behind, with 24-27 clock-offset warnings (docs/performance.md, stop 25)."""
+    scen, run, summ = _fly(children, tmp_path, 8, 150, "--realtime", "--log-level", "WARNING")
+    assert summ["complete"] and not summ["collisions"], summ.get("reason")
+    procs = summ["processes"]
+    agents = [procs[f"agent{r.id}"] for r in scen.robot]
+    assert all(a["nice"] == 19 and a["autogroup_nice"] in (19, None) for a in agents), agents
+    assert procs["world"]["nice"] < 19 and procs["recorder"]["nice"] < 19
+    world = summ["world"]
+    # Measured (3 runs): at most 0.7-11.9 ms behind, 0-1 of 750 ticks begun more than a tick late; at niceness 0
+    # 32-69 ms and 85-201. Bounds: three ticks (a mocap frame three periods late), 2 % of the ticks.
+    assert world["lag_max_ms"] <= 3 * scen.tick_ns * 1e-6 and world["late_ticks"] <= 15, world
+    assert not any(e["kind"] in ("world_late", "clock_offset") for e in run.events)
+    clock = f"formflight/{scen.fleet.name}/clock"
+    assert not any(clock in summ["robots"][str(r.id)]["dropped_messages"] for r in scen.robot)
+    t0, t1 = int((scen.leader.start_s + 1.5) * _NS), int(scen.track_end_s * _NS)
+    shape = formation_shape(scen)
+    worst = max(float(np.sqrt(np.mean(pair_shape_error(run, shape, int(i), int(j), t0, t1)[1] ** 2)))
+                for i, js in scen.formation.graph.items() for j in js)
+    print(f"8 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms, shape error RMS worst "
+          f"{worst * 100:.2f} cm", file=sys.stderr)
+    assert worst < SHAPE_RT8_BOUND_M, worst
 
 
 def test_the_progress_line_names_who_is_not_ready():

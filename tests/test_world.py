@@ -450,3 +450,15 @@ def test_mocap_latest_record_wins_at_equal_stamps():
     core = _airborne(z=1.0, mocap=MocapConfig(noise_pos_m=0.0, noise_att_rad=0.0, latency_ms=5.0))
     stamp, p, _ = core.mocap.measured_truth(5_000_000)
     assert stamp == 0 and p[0, 2] == pytest.approx(1.0)
+
+
+def test_lateness_reports_each_doubling_of_the_lag_once():
+    """A realtime world's lag behind its wall clock (world.process.Lateness): ``world_late`` at 0.1 s, then at
+    each doubling, not every tick; the ticks begun more than a tick late are counted, the worst lag kept."""
+    from formflight.world.process import Lateness
+
+    late = Lateness(tick_s=0.01)
+    said = [late.note(lag) for lag in (0.0, 0.005, 0.02, 0.099, 0.1, 0.15, 0.19, 0.2, 0.9, 0.3, 0.01)]
+    assert said == [False, False, False, False, True, False, False, True, True, False, False]
+    assert late.next_s == pytest.approx(1.6)  # 0.9 passed 0.4 and 0.8 at once: the next level is 1.6 s
+    assert late.figures() == {"lag_max_ms": 900.0, "late_ticks": 8}

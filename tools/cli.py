@@ -42,6 +42,9 @@ def _up(argv: Sequence[str]) -> int:
     ap.add_argument("--pin-cpus", choices=PIN_MODES, default="auto",
                     help="pin each process to one CPU, round robin (auto: a lockstep fleet of more processes than "
                          "CPUs; docs/decisions.md)")
+    ap.add_argument("--agent-nice", type=int, choices=range(20), metavar="0-19", default=None,
+                    help="the agents' CPU niceness (default: 19 in realtime, so the world keeps the wall clock "
+                         "on a loaded host; 0 in lockstep; docs/decisions.md)")
     ap.add_argument("--view-wait", action="store_true",
                     help="with --view: start the flight only once a Foxglove client has subscribed")
     a = ap.parse_args(argv)
@@ -59,7 +62,7 @@ def _up(argv: Sequence[str]) -> int:
                              progress=not a.no_progress, log_level=a.log_level, view=a.view or a.view_wait,
                              view_host=a.view_host, view_port=a.view_port, view_wait=a.view_wait,
                              foxglove=a.foxglove, print_summary=not a.as_json, secure=a.secure, topology=a.topology,
-                             pin_cpus=a.pin_cpus))
+                             pin_cpus=a.pin_cpus, agent_nice=a.agent_nice))
     if a.as_json and (out / "summary.json").exists():
         print((out / "summary.json").read_text())
     return rc

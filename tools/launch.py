@@ -65,8 +65,8 @@ from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 from formflight.world.vehicle_links import lockstep_overlap
 
-__all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "STAR_FROM_ROBOTS", "TOPOLOGIES", "expected_load", "launch",
-           "pinned_cpus", "topology_of", "write_json_atomic"]
+__all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "REALTIME_AGENT_NICE", "STAR_FROM_ROBOTS", "TOPOLOGIES",
+           "agent_nice", "expected_load", "launch", "pinned_cpus", "topology_of", "write_json_atomic"]
 
 PIN_MODES = ("auto", "on", "off")
 TOPOLOGIES = ("auto", "peers", "router")
@@ -74,6 +74,10 @@ TOPOLOGIES = ("auto", "peers", "router")
 # less than the mesh (RTF +30 %: five star runs against three), at 16 and 32 the two were level
 # (docs/performance.md, stop 22).
 STAR_FROM_ROBOTS = 32
+# In realtime the agents yield the CPU to the world (the physics is the fleet's wall clock), netem, the
+# recorder and the router: a 16-robot fleet on 2 cores put the world 1.9 s behind its clock at nice 0
+# and 1.0 s at 10 (past guard.clock_tolerance_s every agent refuses it), 5 ms at 19 (docs/decisions.md).
+REALTIME_AGENT_NICE = 19
 
 _TAIL_LINES = 40
 
@@ -99,6 +103,7 @@ class LaunchConfig:
     # (docs/decisions.md). --secure is always a star.
     topology: str = "auto"
     pin_cpus: str = "auto"  # PIN_MODES: each local process on one CPU, round robin (docs/decisions.md)
+    agent_nice: int | None = None  # the agents' niceness, 0-19; None: REALTIME_AGENT_NICE in realtime, 0 in lockstep
 
 
 @dataclass
@@ -114,6 +119,8 @@ class _Proc:
     ready_at: float | None = None  # when its liveliness token appeared (the launcher watches them)
     rss_peak_kb: int | None = None  # VmHWM, sampled from /proc while it runs
     cpus: list[int] | None = None  # the CPUs it may run on, as the kernel has them (one when pinned)
+    nice: int | None = None  # its niceness as the kernel has it
+    autogroup_nice: int | None = None  # its session's autogroup's, where the kernel has autogroups
     cpu_s: float | None = None  # its CPU (every thread) from spawn to the flight's end, sampled from /proc each second
 
     @property
@@ -251,7 +258,8 @@ def _process_figures(procs: Sequence[_Proc], t_launch: float, t_first_tick: floa
     per = {p.name: {"startup_s": None if p.ready_at is None else round(p.ready_at - p.spawned_at, 3),
                     "rss_peak_mb": None if p.rss_peak_kb is None else round(p.rss_peak_kb / 1024, 1),
                     "cpu_s": None if p.cpu_s is None else round(p.cpu_s, 3),
-                    "cpus": p.cpus} for p in procs}
+                    "cpus": p.cpus, "nice": p.nice,
+                    "autogroup_nice": p.autogroup_nice} for p in procs}
     agents = sorted(p.rss_peak_kb / 1024 for p in procs if p.name.startswith("agent") and p.rss_peak_kb)
     up = [p.ready_at - p.spawned_at for p in procs if p.name.startswith("agent") and p.ready_at is not None]
     out: dict[str, Any] = {"processes": per,
@@ -318,15 +326,48 @@ class CpuPlacer:
         return cpu
 
 
-def _child_setup(cpu: int | None) -> None:
+def agent_nice(cfg_nice: int | None, lockstep: bool) -> int:
+    """The agents' niceness: ``cfg_nice`` (0-19) or, by default, :data:`REALTIME_AGENT_NICE` in realtime and
+    0 in lockstep (there the world waits for every agent: none may be starved)."""
+    if cfg_nice is None:
+        return 0 if lockstep else REALTIME_AGENT_NICE
+    if not 0 <= int(cfg_nice) <= 19:
+        raise ValueError(f"agent_nice {cfg_nice!r}: an integer from 0 to 19")
+    return int(cfg_nice)
+
+
+def _child_setup(cpu: int | None, nice: int = 0) -> None:
     """Child side of fork, before exec: dies with the launcher; runs on ``cpu`` alone when pinned (its
-    threads, Zenoh's among them, inherit it)."""
+    threads, Zenoh's among them, inherit it); at niceness ``nice``, its session's autogroup too (with the
+    kernel's autogroups, as on most desktops and this VM, a process's niceness weighs only against its
+    own session: each child starts one, so only the autogroup's niceness yields to the others)."""
     _die_with_parent()
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
+    if nice:
+        os.nice(nice)
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except OSError:  # no autogroups here (or no /proc): the process's niceness is the whole story
+            pass
 
 
-def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str], cpu: int | None = None) -> _Proc:
+def _niceness(pid: int) -> tuple[int | None, int | None]:
+    """(the process's niceness, its autogroup's), None where the kernel cannot tell."""
+    try:
+        nice: int | None = os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        nice = None
+    try:  # "/autogroup-12 nice 19"
+        with open(f"/proc/{pid}/autogroup") as f:
+            return nice, int(f.read().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return nice, None
+
+
+def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str], cpu: int | None = None,
+           nice: int = 0) -> _Proc:
     log_path = logs / f"{name.replace('/', '')}.log"
     try:
         fh: IO[bytes] | None = open(log_path, "wb")  # noqa: SIM115 - the pump thread owns it
@@ -334,12 +375,13 @@ def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str], cpu: int
         fh = None
     p = subprocess.Popen([sys.executable, "-m", f"formflight.{args[0]}", *args[1:]], stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                         preexec_fn=functools.partial(_child_setup, cpu))
+                         preexec_fn=functools.partial(_child_setup, cpu, nice))
     proc = _Proc(name, p, log_path)
-    try:  # Popen returns once the child has exec'd: its affinity is set
+    try:  # Popen returns once the child has exec'd: its affinity and niceness are set
         proc.cpus = sorted(os.sched_getaffinity(p.pid))
     except OSError:  # already gone
         pass
+    proc.nice, proc.autogroup_nice = _niceness(p.pid)
     if fh is None:
         proc.log_error = f"cannot open {log_path}"
     proc.reader = threading.Thread(target=_pump, args=(proc, p.stdout, fh), name=f"log-{name}", daemon=True)
@@ -451,9 +493,11 @@ def launch(cfg: LaunchConfig) -> int:
     n_procs = 2 + star + (scen.netem is not None) + cfg.view + len(scen.robot)
     cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
     placer = None if cpus is None else CpuPlacer(cpus, len(scen.robot), lockstep_overlap(scen).on)
+    nice = agent_nice(cfg.agent_nice, lockstep)
 
     def spawn(name: str, args: list[str]) -> _Proc:
-        return _spawn(name, args, logs, env, None if placer is None else placer.place(name))
+        return _spawn(name, args, logs, env, None if placer is None else placer.place(name),
+                      nice if name.startswith("agent") else 0)
     try:
         secure = _Secure(out, scen, port, view=cfg.view) if cfg.secure else None
         if star:  # the hub first: every other process is its client

@@ -100,8 +100,9 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
             out["silent_ticks"] = d.get("silent_ticks", {})
             if "step_cpu_s" in d:  # the world's own costs (issue 11, item 4)
                 out["world"] = {k: d.get(k) for k in ("vehicles", "steps", "step_cpu_s", "publish_cpu_s", "cpu_s",
-                                                      "step_us_per_vehicle", "steps_ahead",
-                                                      "announced_ticks")}
+                                                      "step_us_per_vehicle", "steps_ahead", "announced_ticks")}
+                # realtime: how far behind the wall clock its ticks began (world.process.Lateness)
+                out["world"].update({k: d[k] for k in ("lag_max_ms", "late_ticks") if k in d})
         elif ev.get("kind") == "recorder_end" and ev.get("source") == "recorder":
             d = ev.get("details", {})
             out["recorder"] = {k: d.get(k) for k in ("written", "dropped_total", "queue_peak_items", "queue_peak_bytes",

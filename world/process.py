@@ -16,7 +16,11 @@ left at a tick already stepped, so the world announces tick k+1 (clock and state
 commands are in and steps the rest of tick k while the agents compute k+1 — its mocap samples and truths
 follow when it gets there. The physics is then off the lockstep's critical path, and the flight is the
 same to the last bit: every step sees the same commands, every agent the same states.
-In realtime the same loop is paced by the wall clock and never waits for anyone.
+In realtime the same loop is paced by the wall clock and never waits for anyone. It cannot run ahead of
+its wall clock, only fall behind it (a loaded host): :class:`Lateness` measures how far, the
+``world_late`` event says so as it grows, and ``run_end`` reports the most (``lag_max_ms``) and the ticks
+begun more than a tick late (``late_ticks``). Past ``guard.clock_tolerance_s`` every agent refuses the
+clock; the launcher runs the agents at a lower priority in realtime so the world keeps it (docs/decisions.md).
 
 A command is applied only if :class:`formflight.shell.lockstep.CommandGate` takes it: it answers the
 latest state the world sent (lockstep: that very tick; realtime: a published tick at most
@@ -58,6 +62,31 @@ from formflight.world.vehicle_links import VehicleLinks, lockstep_overlap
 
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 OFF_HEIGHT_M = 0.10  # "off" is taken only this close to the ground (see _World._may_cut)
+LATE_FIRST_S = 0.1  # realtime: world_late is emitted at this lag behind the wall clock, then at each doubling
+
+
+class Lateness:
+    """How far a realtime world's ticks begin behind its wall clock. :meth:`note` takes each tick's lag (s,
+    negative when early) and returns True when it passes the next reporting level (``first_s``, then each
+    doubling): the moment to say so once, not every tick."""
+
+    def __init__(self, tick_s: float, first_s: float = LATE_FIRST_S) -> None:
+        self.tick_s, self.next_s = float(tick_s), float(first_s)
+        self.max_s = 0.0
+        self.late_ticks = 0  # ticks begun more than one tick late
+
+    def note(self, lag_s: float) -> bool:
+        if lag_s > self.tick_s:
+            self.late_ticks += 1
+        self.max_s = max(self.max_s, lag_s)
+        if lag_s < self.next_s:
+            return False
+        while self.next_s <= lag_s:
+            self.next_s *= 2.0
+        return True
+
+    def figures(self) -> dict[str, float | int]:
+        return {"lag_max_ms": round(self.max_s * 1e3, 3), "late_ticks": self.late_ticks}
 
 __all__ = ["WorldProcessConfig", "main", "cli"]
 
@@ -96,8 +125,12 @@ class _World:
         # Its vehicles' commands and its virtual leaders' acks, by name (not cmd/*: issue 11).
         answers = [self.keys.cmd(r.id) if r.has_vehicle else self.keys.ack(f"agent/{r.id}") for r in s.robot]
         self.subs = [session.declare_subscriber(k, self.inbox.handler) for k in answers]
-        self.pub_clock = session.declare_publisher(self.keys.clock, congestion_control=_BLOCK)
-        self.pub_state = {i: session.declare_publisher(self.keys.state(i), congestion_control=_BLOCK) for i in self.ids}
+        # Realtime: the clock and the mocap states go as the lab's mocap does (UDP): a sample a starved
+        # subscriber cannot take is dropped rather than stall the physics, which is the fleet's wall clock.
+        # The truths (for the recorder, which keeps up) are never dropped.
+        live = _BLOCK if self.lockstep else zenoh.CongestionControl.DROP
+        self.pub_clock = session.declare_publisher(self.keys.clock, congestion_control=live)
+        self.pub_state = {i: session.declare_publisher(self.keys.state(i), congestion_control=live) for i in self.ids}
         self.pub_truth = {i: session.declare_publisher(self.keys.truth(i), congestion_control=_BLOCK) for i in self.ids}
         self.liveliness = Liveliness()
         # Every agent answers each tick: a vehicle's with its command, a virtual leader's with an ack.
@@ -221,6 +254,14 @@ class _World:
         for i, b in zip(self.ids, states, strict=True):
             self.pub_state[i].put(b)
 
+    def _late(self, t_ns: int, lag_s: float, tolerance_s: float) -> None:
+        """Realtime: tick ``t_ns`` begins ``lag_s`` behind the wall clock — said once per level (:class:`Lateness`)."""
+        self.events.emit(t_ns, "world_late", lag_ms=round(lag_s * 1e3, 1), tolerance_ms=tolerance_s * 1e3)
+        self.log.warning("the world is %.2f s behind the wall clock at fleet time %.2f s: this host cannot carry "
+                         "the fleet in realtime%s (lockstep flies the same fleet at whatever speed it can)", lag_s,
+                         t_ns * 1e-9, f"; past {tolerance_s:g} s every agent refuses its clock"
+                         if lag_s < tolerance_s else "; the agents refuse its clock now")
+
     def _contacts(self, t_ns: int) -> None:
         on = np.asarray(self.core.on_ground, bool)
         for k in np.flatnonzero(on != self.was_on_ground):
@@ -264,6 +305,7 @@ class _World:
         # publishing the clock, states and truths (main thread, time.thread_time: waiting costs nothing).
         step_cpu = publish_cpu = 0.0
         announced, announced_ticks = False, 0
+        late = Lateness(self.tick_ns * 1e-9)
         cpu0 = time.process_time()
         for tick in range(n_ticks + 1):
             if self.stop.is_set():
@@ -276,6 +318,8 @@ class _World:
                 lag = wall0 + t_ns * 1e-9 - time.perf_counter()
                 if lag > 0:
                     time.sleep(lag)
+                elif late.note(-lag):
+                    self._late(t_ns, -lag, s.guard.clock_tolerance_s)
             if not announced:  # (announced: commands wait for the barrier, where "off" is judged at t_ns)
                 self._handle(t_ns)
             c0 = time.thread_time()
@@ -309,6 +353,7 @@ class _World:
                          vehicle_links=self.links.stats(), vehicles=len(self.ids), steps=n_ticks * self.steps_per_tick,
                          step_cpu_s=step_cpu, publish_cpu_s=publish_cpu, cpu_s=time.process_time() - cpu0,
                          steps_ahead=self.steps_ahead, announced_ticks=announced_ticks,
+                         **({} if lockstep else late.figures()),
                          step_us_per_vehicle=step_cpu * 1e6 / max(1, n_ticks * self.steps_per_tick * len(self.ids)))
         self.log.info("run end: %.1f s fleet time in %.2f s wall (RTF %.2f)", s.duration_s, wall,
                       s.duration_s / max(wall, 1e-9))
