@@ -731,3 +731,7 @@ def _print_summary(summ: dict) -> None:
     if "real_time_factor" in summ:
         print(f"real-time factor {summ['real_time_factor']:.2f} ({summ.get('wall_time_s', 0):.1f} s wall)",
               file=sys.stderr)
+    world = summ.get("world") or {}
+    if "lag_max_ms" in world:  # realtime: how well the world kept its wall clock (world.process.Lateness)
+        print(f"world behind the wall clock: at most {world['lag_max_ms']:.1f} ms, {world['late_ticks']} ticks "
+              "begun more than a tick late", file=sys.stderr)
