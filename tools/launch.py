@@ -75,8 +75,8 @@ TOPOLOGIES = ("auto", "peers", "router")
 # (docs/performance.md, stop 22).
 STAR_FROM_ROBOTS = 32
 # In realtime the agents yield the CPU to the world (the physics is the fleet's wall clock), netem, the
-# recorder and the router: a 16-robot fleet on 2 cores put the world 1.9 s behind its clock at nice 0
-# and 1.0 s at 10 (past guard.clock_tolerance_s every agent refuses it), 5 ms at 19 (docs/decisions.md).
+# recorder and the router: 8 robots on 2 cores put the world 71-1008 ms behind its clock at niceness 0
+# (past guard.clock_tolerance_s every agent refuses it), 1.7-2.1 ms at 19 (docs/performance.md, stop 25).
 REALTIME_AGENT_NICE = 19
 
 _TAIL_LINES = 40

@@ -60,6 +60,8 @@ from formflight.world.factory import build_core
 from formflight.world.model import REST_HEIGHT_M
 from formflight.world.vehicle_links import VehicleLinks, lockstep_overlap
 
+__all__ = ["Lateness", "WorldProcessConfig", "main", "cli"]
+
 _BLOCK = zenoh.CongestionControl.BLOCK  # lockstep messages must never be dropped
 OFF_HEIGHT_M = 0.10  # "off" is taken only this close to the ground (see _World._may_cut)
 LATE_FIRST_S = 0.1  # realtime: world_late is emitted at this lag behind the wall clock, then at each doubling
@@ -87,8 +89,6 @@ class Lateness:
 
     def figures(self) -> dict[str, float | int]:
         return {"lag_max_ms": round(self.max_s * 1e3, 3), "late_ticks": self.late_ticks}
-
-__all__ = ["WorldProcessConfig", "main", "cli"]
 
 
 @dataclass(frozen=True)
