@@ -138,3 +138,17 @@ def test_the_agents_yield_to_the_world_in_realtime_only():
     for bad in (-1, 20):
         with pytest.raises(ValueError, match="agent_nice"):
             agent_nice(bad, lockstep=False)
+
+
+def test_a_realtime_fleet_too_big_for_the_host_is_foreseen():
+    """expected_cores: what the launcher's processes want at real time (expected_load x a follower's measured
+    0.13 core-s per fleet s). 8 robots fit 2 cores (flown: the agents acted on 98-99 % of the ticks), 16 do not
+    (20-28 %): the launcher warns before such a realtime flight (docs/performance.md, stop 25)."""
+    from formflight.tools.launch import AGENT_CORE_S_PER_FLEET_S, expected_cores
+
+    def fleet(n: int) -> list[str]:
+        return ["world", "recorder", *(f"agent{i}" for i in range(1, n + 1))]
+
+    assert expected_cores(fleet(8), 8) == pytest.approx(AGENT_CORE_S_PER_FLEET_S * (8 + 3.96 + 1.16))
+    assert expected_cores(fleet(4), 4) < expected_cores(fleet(8), 8) < 2.0 < expected_cores(fleet(16), 16)
+    assert expected_cores(["router", *fleet(64)], 64) > expected_cores(fleet(64), 64)  # the router counts

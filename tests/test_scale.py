@@ -21,9 +21,10 @@ from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
 from formflight.wire.scenario import load_scenario
 
 _NS = 1_000_000_000
-# Realtime is not repeatable to the digit: worst graph edge RMS 1.02 cm measured (this VM, quiet); bound 3 cm,
-# room for a loaded CI host (the realtime chaos test saw 6.5 cm at a load average of 10 for the 4-robot formation).
-SHAPE_RT8_BOUND_M = 0.03
+# Realtime is not repeatable to the digit: worst graph edge RMS 0.93 and 0.97 cm measured (the agents acting on
+# 98-99 % of the ticks; 1.35 cm over every pair when they acted on 79-88 %); bound 3 cm, room for a loaded CI
+# host (the realtime chaos test saw 6.5 cm at a load average of 10 for the 4-robot formation).
+SHAPE_RT6_BOUND_M = 0.03
 # A short run: takeoff at 0.2 s (1.5 s), goto 0.5 s, the paper's course in 5 s from 2.5 s, the run ends at its end.
 _SHORT = ["schedule.takeoff_at_s=0.2", "schedule.takeoff_s=1.5", "schedule.goto_s=0.5", "leader.start_s=2.5",
           "fleet.duration_s=7.5"]
@@ -49,6 +50,7 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
     assert not any(summ["silent_ticks"].values()), summ["silent_ticks"]  # every agent answered every tick
     ends = [e for e in run.events if e["kind"] == "agent_end"]
     assert len(ends) == n and all(e["details"]["ticks"] == int(scen.duration_ns // 10_000_000) + 1 for e in ends)
+    assert all(summ["robots"][str(r.id)]["ticks_share"] == 1.0 for r in scen.robot)  # lockstep: every tick
     rec = next(e["details"] for e in run.events if e["kind"] == "recorder_end")
     assert rec["dropped_total"] == 0 and rec["queue_peak_items"] > 0
     assert 0 < rec["cpu_s"] < rec["wall_s"] * os.cpu_count()  # its CPU, every thread (figures: bench scale)
@@ -152,32 +154,44 @@ def test_four_robots_fly_a_grid_through_one_plain_router(children, tmp_path):
 
 
 @pytest.mark.timeout(180)
-def test_eight_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
-    """Realtime on a loaded host: 8 robots want ~1.6 of this VM's 2 cores. The launcher runs the agents at
-    niceness 19 (their sessions' autogroups too), so the world — the fleet's wall clock — is never starved:
-    its ticks begin within three ticks of the wall clock, no agent ever refuses or doubts its clock, and the
-    formation flies. At the agents' niceness 0 the same fleet (8 s course) put the world 71 and 1 008 ms
-    behind, with 24-27 clock-offset warnings (docs/performance.md, stop 25)."""
-    scen, run, summ = _fly(children, tmp_path, 8, 150, "--realtime", "--log-level", "WARNING")
+def test_six_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
+    """Realtime on a loaded host: 6 robots want ~1.4 of this VM's 2 cores (more at its slower hours). The
+    launcher runs the agents at niceness 19 (their sessions' autogroups too), so the world — the fleet's wall
+    clock — is never starved: its ticks begin within three ticks of the wall clock and no agent doubts its
+    clock. At the agents' niceness 0 the same run put the world 113 and 486 ms behind (160 and 617 ticks late,
+    `world_late` events, 6 clock-offset warnings; docs/performance.md, stop 25). What a starved agent pays
+    instead — ticks it skips to the newest state — is reported, not bounded here: it is the host's speed."""
+    scen, run, summ = _fly(children, tmp_path, 6, 150, "--realtime", "--log-level", "WARNING")
     assert summ["complete"] and not summ["collisions"], summ.get("reason")
     procs = summ["processes"]
     agents = [procs[f"agent{r.id}"] for r in scen.robot]
     assert all(a["nice"] == 19 and a["autogroup_nice"] in (19, None) for a in agents), agents
     assert procs["world"]["nice"] < 19 and procs["recorder"]["nice"] < 19
     world = summ["world"]
-    # Measured (3 runs): at most 0.7-11.9 ms behind, 0-1 of 750 ticks begun more than a tick late; at niceness 0
-    # 32-69 ms and 85-201. Bounds: three ticks (a mocap frame three periods late), 2 % of the ticks.
+    # Measured (2 runs): at most 2.3 and 17.3 ms behind, 0 and 5 of 750 ticks begun more than a tick late.
+    # Bounds: three ticks (a mocap frame three periods late), 2 % of the ticks.
     assert world["lag_max_ms"] <= 3 * scen.tick_ns * 1e-6 and world["late_ticks"] <= 15, world
     assert not any(e["kind"] in ("world_late", "clock_offset") for e in run.events)
     clock = f"formflight/{scen.fleet.name}/clock"
     assert not any(clock in summ["robots"][str(r.id)]["dropped_messages"] for r in scen.robot)
+    # The ticks each agent acted on (97-100 % and 79-88 % in the two runs; 20-28 % for 16 robots), as the
+    # launcher foresaw and reported them: 1.4 cores wanted, no warning; the share line, its verdict below 80 %.
+    shares = [summ["robots"][str(r.id)]["ticks_share"] for r in scen.robot]
+    assert all(0.0 < x <= 1.0 for x in shares), shares
+    cpus = len(os.sched_getaffinity(0))
+    assert summ["realtime_load"] == {"expected_cores": pytest.approx(1.40, abs=0.01), "cpus": cpus}
+    log = (tmp_path / "up.log").read_text()
+    assert ("the agents will miss ticks" in log) == (summ["realtime_load"]["expected_cores"] > cpus)
+    line = re.search(r"agents acted on (\d+)%-(\d+)% of the run's ticks(: the host could not carry them)?", log)
+    assert line and abs(int(line[1]) - min(shares) * 100) <= 1 and bool(line[3]) == (min(shares) < 0.8), log[-2000:]
     t0, t1 = int((scen.leader.start_s + 1.5) * _NS), int(scen.track_end_s * _NS)
     shape = formation_shape(scen)
     worst = max(float(np.sqrt(np.mean(pair_shape_error(run, shape, int(i), int(j), t0, t1)[1] ** 2)))
                 for i, js in scen.formation.graph.items() for j in js)
-    print(f"8 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms, shape error RMS worst "
-          f"{worst * 100:.2f} cm", file=sys.stderr)
-    assert worst < SHAPE_RT8_BOUND_M, worst
+    print(f"6 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms, agents acted on "
+          f"{min(shares):.0%}-{max(shares):.0%} of the ticks, shape error RMS worst {worst * 100:.2f} cm",
+          file=sys.stderr)
+    assert worst < SHAPE_RT6_BOUND_M, worst
 
 
 def test_the_progress_line_names_who_is_not_ready():

@@ -66,7 +66,8 @@ from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 from formflight.world.vehicle_links import lockstep_overlap
 
 __all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "REALTIME_AGENT_NICE", "STAR_FROM_ROBOTS", "TOPOLOGIES",
-           "agent_nice", "expected_load", "launch", "pinned_cpus", "topology_of", "write_json_atomic"]
+           "agent_nice", "expected_cores", "expected_load", "launch", "pinned_cpus", "topology_of",
+           "write_json_atomic"]
 
 PIN_MODES = ("auto", "on", "off")
 TOPOLOGIES = ("auto", "peers", "router")
@@ -78,6 +79,9 @@ STAR_FROM_ROBOTS = 32
 # recorder and the router: 8 robots on 2 cores put the world 71-1008 ms behind its clock at niceness 0
 # (past guard.clock_tolerance_s every agent refuses it), 1.7-2.1 ms at 19 (docs/performance.md, stop 25).
 REALTIME_AGENT_NICE = 19
+# A follower's CPU in flight, core-s per fleet s (the lab plant, 3 neighbours: 0.128-0.161 at 4-64 robots in
+# lockstep, 0.107-0.120 at 8 in realtime; docs/performance.md): the unit of expected_load.
+AGENT_CORE_S_PER_FLEET_S = 0.13
 
 _TAIL_LINES = 40
 
@@ -305,6 +309,13 @@ def expected_load(name: str, robots: int) -> float:
             "netem": 0.5 + 0.075 * n}.get(name.rstrip("0123456789"), 1.0)
 
 
+def expected_cores(names: Sequence[str], robots: int) -> float:
+    """The CPU (cores) the launcher's processes ``names`` want at real time: :func:`expected_load` in agents
+    times :data:`AGENT_CORE_S_PER_FLEET_S` — 1.7 for 8 robots, 2.9 for 16. Above the host's CPUs a realtime
+    fleet's agents starve (16 on 2 cores acted on 20-28 % of the ticks; docs/performance.md, stop 25)."""
+    return AGENT_CORE_S_PER_FLEET_S * sum(expected_load(n, robots) for n in names)
+
+
 class CpuPlacer:
     """Which CPU each pinned process gets, in the order they start. Round robin — unless the world overlaps
     its physics with the agents' tick (``world.vehicle_links.lockstep_overlap``): then it works while they
@@ -494,6 +505,14 @@ def launch(cfg: LaunchConfig) -> int:
     cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
     placer = None if cpus is None else CpuPlacer(cpus, len(scen.robot), lockstep_overlap(scen).on)
     nice = agent_nice(cfg.agent_nice, lockstep)
+    names = [*(["router"] if star else []), "world", "recorder", *(["netem"] if scen.netem is not None else []),
+             *(["view"] if cfg.view else []), *(f"agent{r.id}" for r in scen.robot)]
+    realtime_load = None if lockstep else {"expected_cores": round(expected_cores(names, len(scen.robot)), 2),
+                                           "cpus": len(os.sched_getaffinity(0))}
+    if realtime_load and realtime_load["expected_cores"] > realtime_load["cpus"]:
+        print(f"formflight: {len(scen.robot)} robots in realtime want about {realtime_load['expected_cores']:.1f} "
+              f"cores and this host gives {realtime_load['cpus']}: the agents will miss ticks and the formation "
+              "may not hold (lockstep flies the same fleet at whatever speed the host can)", file=sys.stderr)
 
     def spawn(name: str, args: list[str]) -> _Proc:
         return _spawn(name, args, logs, env, None if placer is None else placer.place(name),
@@ -650,7 +669,7 @@ def launch(cfg: LaunchConfig) -> int:
     status = _finish_summary(out, scen, status, reasons, deaths, bad_logs, cfg.print_summary,
                              {**_process_figures(procs, t_launch, t_first_tick), "cpu_pinning": cpus,
                               "cpu_placement": placer and ("by load" if placer.by_load else "round robin"),
-                              "topology": topology})
+                              "topology": topology, "realtime_load": realtime_load})
     if cfg.foxglove and status == 0 and (out / "run.mcap").exists():
         from formflight.tools.export import export_foxglove
 
@@ -735,3 +754,7 @@ def _print_summary(summ: dict) -> None:
     if "lag_max_ms" in world:  # realtime: how well the world kept its wall clock (world.process.Lateness)
         print(f"world behind the wall clock: at most {world['lag_max_ms']:.1f} ms, {world['late_ticks']} ticks "
               "begun more than a tick late", file=sys.stderr)
+        shares = [r["ticks_share"] for r in summ.get("robots", {}).values() if "ticks_share" in r]
+        if shares:  # a starved realtime agent acts on the newest state only: it skips ticks
+            print(f"agents acted on {min(shares):.0%}-{max(shares):.0%} of the run's ticks"
+                  + (": the host could not carry them in realtime" if min(shares) < 0.8 else ""), file=sys.stderr)

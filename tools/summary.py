@@ -87,6 +87,9 @@ def summarise(run: RunData, scen: Scenario) -> dict[str, Any]:
                     entry["plan_age_on_arrival_ms"] = ev["details"].get("plan_age_ms")
                     entry["plans_received"] = ev["details"]["plans_received"]
                 entry["final_phase"] = ev.get("details", {}).get("phase")
+                if isinstance(d.get("ticks"), int):  # ticks it acted on (realtime: fewer when starved)
+                    entry["ticks_acted"] = d["ticks"]
+                    entry["ticks_share"] = d["ticks"] / (scen.duration_ns // scen.tick_ns + 1)
         robots[str(i)] = entry
     out: dict[str, Any] = {"scenario": scen.source, "fleet": scen.fleet.name, "duration_s": scen.duration_s,
                            "track_window_s": [scen.leader.start_s, scen.track_end_s], "robots": robots,
