@@ -501,12 +501,11 @@ def launch(cfg: LaunchConfig) -> int:
     # processes this launcher starts.
     topology = topology_of(cfg, len(scen.robot))
     star = topology != "peers"
-    n_procs = 2 + star + (scen.netem is not None) + cfg.view + len(scen.robot)
-    cpus = pinned_cpus(cfg.pin_cpus, n_procs, lockstep)
-    placer = None if cpus is None else CpuPlacer(cpus, len(scen.robot), lockstep_overlap(scen).on)
-    nice = agent_nice(cfg.agent_nice, lockstep)
     names = [*(["router"] if star else []), "world", "recorder", *(["netem"] if scen.netem is not None else []),
              *(["view"] if cfg.view else []), *(f"agent{r.id}" for r in scen.robot)]
+    cpus = pinned_cpus(cfg.pin_cpus, len(names), lockstep)
+    placer = None if cpus is None else CpuPlacer(cpus, len(scen.robot), lockstep_overlap(scen).on)
+    nice = agent_nice(cfg.agent_nice, lockstep)
     realtime_load = None if lockstep else {"expected_cores": round(expected_cores(names, len(scen.robot)), 2),
                                            "cpus": len(os.sched_getaffinity(0))}
     if realtime_load and realtime_load["expected_cores"] > realtime_load["cpus"]:
