@@ -21,8 +21,8 @@ from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
 from formflight.wire.scenario import load_scenario
 
 _NS = 1_000_000_000
-# Realtime is not repeatable to the digit: worst graph edge RMS 0.93 and 0.97 cm measured (the agents acting on
-# 98-99 % of the ticks; 1.35 cm over every pair when they acted on 79-88 %); bound 3 cm, room for a loaded CI
+# Realtime is not repeatable to the digit: worst graph edge RMS 0.93-1.33 cm measured (the agents acting on
+# 95-99 % of the ticks; 1.35 cm over every pair when they acted on 79-88 %); bound 3 cm, room for a loaded CI
 # host (the realtime chaos test saw 6.5 cm at a load average of 10 for the 4-robot formation).
 SHAPE_RT6_BOUND_M = 0.03
 # A short run: takeoff at 0.2 s (1.5 s), goto 0.5 s, the paper's course in 5 s from 2.5 s, the run ends at its end.
