@@ -74,15 +74,8 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
         else:
             assert radio["radio_kbps_track"] <= 57.6 and radio["radio_kbps_peak_1s"] < 80.0, (r.id, radio)
     # Every follower holds its place against the robots it hears, in the track window less its first 1.5 s.
-    t0 = int((scen.leader.start_s + 1.5) * _NS)
-    t1 = int(scen.track_end_s * _NS)
-    shape = formation_shape(scen)
-    worst = {}
-    for i, js in scen.formation.graph.items():
-        for j in js:
-            _, e, _ = pair_shape_error(run, shape, int(i), int(j), t0, t1)
-            assert len(e) > 50
-            worst[f"{j}-{i}"] = float(np.sqrt(np.mean(e**2)))
+    worst, fewest = _edge_shape_rms(run, scen)
+    assert fewest > 50
     w = max(worst, key=worst.get)
     figures = {"shape_rms_max_cm": worst[w] * 100, "startup_s": summ["startup_s"],
                "rss_per_agent_mb": summ["rss_per_agent_mb"]["median"], "rtf": summ["real_time_factor"],
@@ -109,6 +102,20 @@ def _check_fleet(scen, run, summ, shape_bound_m: float) -> dict[str, float]:
         agents_by_cpu = [sum(p["cpus"] == [c] for name, p in procs.items() if name.startswith("agent")) for c in cpus]
         assert agents_by_cpu[cpus.index(world_cpu[0])] < max(agents_by_cpu), agents_by_cpu
     return figures
+
+
+def _edge_shape_rms(run, scen) -> tuple[dict[str, float], int]:
+    """Each graph edge's shape error RMS (m, "j-i") in the track window less its first 1.5 s, and the fewest
+    samples any edge had."""
+    t0, t1 = int((scen.leader.start_s + 1.5) * _NS), int(scen.track_end_s * _NS)
+    shape = formation_shape(scen)
+    rms, fewest = {}, None
+    for i, js in scen.formation.graph.items():
+        for j in js:
+            _, e, _ = pair_shape_error(run, shape, int(i), int(j), t0, t1)
+            fewest = len(e) if fewest is None else min(fewest, len(e))
+            rms[f"{j}-{i}"] = float(np.sqrt(np.mean(e**2)))
+    return rms, fewest or 0
 
 
 def _check_handshake(out: Path, run, sources: list[str]) -> None:
@@ -184,10 +191,7 @@ def test_six_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_pat
     assert ("the agents will miss ticks" in log) == (summ["realtime_load"]["expected_cores"] > cpus)
     line = re.search(r"agents acted on (\d+)%-(\d+)% of the run's ticks(: the host could not carry them)?", log)
     assert line and abs(int(line[1]) - min(shares) * 100) <= 1 and bool(line[3]) == (min(shares) < 0.8), log[-2000:]
-    t0, t1 = int((scen.leader.start_s + 1.5) * _NS), int(scen.track_end_s * _NS)
-    shape = formation_shape(scen)
-    worst = max(float(np.sqrt(np.mean(pair_shape_error(run, shape, int(i), int(j), t0, t1)[1] ** 2)))
-                for i, js in scen.formation.graph.items() for j in js)
+    worst = max(_edge_shape_rms(run, scen)[0].values())
     print(f"6 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms, agents acted on "
           f"{min(shares):.0%}-{max(shares):.0%} of the ticks, shape error RMS worst {worst * 100:.2f} cm",
           file=sys.stderr)

@@ -254,8 +254,9 @@ class _World:
         for i, b in zip(self.ids, states, strict=True):
             self.pub_state[i].put(b)
 
-    def _late(self, t_ns: int, lag_s: float, tolerance_s: float) -> None:
+    def _late(self, t_ns: int, lag_s: float) -> None:
         """Realtime: tick ``t_ns`` begins ``lag_s`` behind the wall clock — said once per level (:class:`Lateness`)."""
+        tolerance_s = self.s.guard.clock_tolerance_s
         self.events.emit(t_ns, "world_late", lag_ms=round(lag_s * 1e3, 1), tolerance_ms=tolerance_s * 1e3)
         self.log.warning("the world is %.2f s behind the wall clock at fleet time %.2f s: this host cannot carry "
                          "the fleet in realtime%s (lockstep flies the same fleet at whatever speed it can)", lag_s,
@@ -319,7 +320,7 @@ class _World:
                 if lag > 0:
                     time.sleep(lag)
                 elif late.note(-lag):
-                    self._late(t_ns, -lag, s.guard.clock_tolerance_s)
+                    self._late(t_ns, -lag)
             if not announced:  # (announced: commands wait for the barrier, where "off" is judged at t_ns)
                 self._handle(t_ns)
             c0 = time.thread_time()
