@@ -94,6 +94,7 @@ def _in_force_error(run, i, t0_ns, t1_ns):
     return np.linalg.norm(run.truth_p[i][m] - run.plan_in_force(i, t[m])[:, :3], axis=1)
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_plan_topic_is_the_plan_in_force_in_every_phase(children, tmp_path):
     """plan/<i> carries what robot i flies in every phase: from takeoff to touchdown its truth stays

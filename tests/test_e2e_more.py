@@ -41,6 +41,7 @@ def test_lockstep_runs_with_the_same_seed_are_identical(children, tmp_path):
     assert state != [p for topic, _, p in streams[0] if topic.endswith("/state/1")], "the seed must matter"
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(400)
 def test_virtual_leader_leads_three_followers(children, tmp_path):
     scen, run = _fly(children, tmp_path, "virtual", ["robot[0].role=\"virtual-leader\"", "leader.duration_s=10"])
@@ -102,3 +103,31 @@ def test_rotor_mode_runs_eq2_in_the_agent(children, tmp_path):
     print(f"rotor mode: median {np.median(err) * 100:.2f} cm, p95 {np.percentile(err, 95) * 100:.2f} cm",
           file=sys.stderr)
     assert np.median(err) < 0.023  # 1.54 cm measured (p95 3.0 cm): eq. (2) at 100 Hz on 5 ms old mocap
+
+
+def test_a_virtual_leaders_core_broadcasts_the_course_without_a_vehicle():
+    """The virtual leader's core (what test_virtual_leader_leads_three_followers flies through the processes,
+    in the extended suite): no vehicle, no command, and the plans it broadcasts fly the paper's course from
+    start_s, through every keyframe."""
+    from formflight.agent.core import AgentCore
+    from formflight.wire.scenario import load_scenario
+    from tests.conftest import SCENARIOS
+
+    s = load_scenario(SCENARIOS / "formation.toml", ['robot[0].role="virtual-leader"', "leader.duration_s=10"])
+    core = AgentCore(s, 1)
+    assert not core.has_vehicle and core.is_leader
+    plans = []
+    for k in range(int((s.leader.start_s + s.leader.duration_s) * 100) + 1):
+        out = core.tick(k * s.tick_ns, None)
+        assert out.mode == "off"
+        if out.plan is not None:
+            plans.append(out.plan)
+    assert len(plans) >= s.leader.duration_s * 2  # re-sent through the track
+    # Every keyframe of the course is passed through (within 1 cm of a 10 ms sampling of the plans in force: at
+    # ~1 m/s a sample lies within 5 mm), the track begins on the first at start_s and ends on the last.
+    t = np.arange(int(s.leader.start_s * 100), int((s.leader.start_s + s.leader.duration_s) * 100) + 1) * s.tick_ns
+    p = np.array([next(q for q in reversed(plans) if q.t0_ns <= tk <= q.t_end_ns).evaluate(int(tk))[:3] for tk in t])
+    for want in np.asarray(s.leader.keyframes, float):
+        assert np.min(np.linalg.norm(p - want[:3], axis=1)) < 0.01, want
+    assert np.allclose(p[0], s.leader.keyframes[0][:3], atol=1e-6)
+    assert np.allclose(p[-1], s.leader.keyframes[-1][:3], atol=1e-6)

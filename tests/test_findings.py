@@ -122,6 +122,7 @@ def test_fig4_formation_past_3_mps_and_6_mps2(fleet):
     assert max(p95.values()) < 0.056 and max(shape.values()) < 0.0068
 
 
+@pytest.mark.slow  # the extended suite (.ci/run runs it after the default one; docs/testing.md)
 @pytest.mark.timeout(600)
 def test_fig6_shape_error_stays_flat_while_tracking_error_grows(fleet):
     """Fig. 6: the paper's course in 16 s and the figure-eight in 9 s merged, every robot-sample (the report's

@@ -152,3 +152,13 @@ def test_a_realtime_fleet_too_big_for_the_host_is_foreseen():
     assert expected_cores(fleet(8), 8) == pytest.approx(AGENT_CORE_S_PER_FLEET_S * (8 + 3.96 + 1.16))
     assert expected_cores(fleet(4), 4) < expected_cores(fleet(8), 8) < 2.0 < expected_cores(fleet(16), 16)
     assert expected_cores(["router", *fleet(64)], 64) > expected_cores(fleet(64), 64)  # the router counts
+    # Warned above 60 % of the host: 6 robots (1.4 cores) acted on 44-57 % of the ticks in a slow hour and
+    # collided, 4 (1.1) on 92-100 % (docs/performance.md, stop 26).
+    from formflight.tools.launch import _realtime_load_warning
+
+    def warn(n: int) -> str | None:
+        return _realtime_load_warning(n, round(expected_cores(fleet(n), n), 2), 2)
+
+    assert warn(4) is None
+    assert "may miss ticks in a slower hour (over 60% of the host)" in warn(6) and "1.4 cores" in warn(6)
+    assert "will miss ticks" in warn(16) and "2.9 cores and this host gives 2" in warn(16)

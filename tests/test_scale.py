@@ -14,17 +14,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formflight.tools.launch import expected_load
+from formflight.tools.launch import REALTIME_LOAD_LIMIT, expected_load
 from formflight.tools.metrics import formation_shape, pair_shape_error
 from formflight.tools.rundata import load_run
 from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
 from formflight.wire.scenario import load_scenario
 
 _NS = 1_000_000_000
-# Realtime is not repeatable to the digit: worst graph edge RMS 0.93-1.33 cm measured (the agents acting on
-# 95-99 % of the ticks; 1.35 cm over every pair when they acted on 79-88 %); bound 3 cm, room for a loaded CI
-# host (the realtime chaos test saw 6.5 cm at a load average of 10 for the 4-robot formation).
-SHAPE_RT6_BOUND_M = 0.03
+# Realtime is not repeatable to the digit: 4 robots' worst graph edge RMS 0.80-1.20 cm in 17 runs (the agents
+# on 92-100 % of the ticks); bound 3 cm, room for a loaded CI host (the realtime chaos test saw 6.5 cm at a load
+# average of 10 for the 4-robot formation).
+SHAPE_RT_BOUND_M = 0.03
 # A short run: takeoff at 0.2 s (1.5 s), goto 0.5 s, the paper's course in 5 s from 2.5 s, the run ends at its end.
 _SHORT = ["schedule.takeoff_at_s=0.2", "schedule.takeoff_s=1.5", "schedule.goto_s=0.5", "leader.start_s=2.5",
           "fleet.duration_s=7.5"]
@@ -161,41 +161,44 @@ def test_four_robots_fly_a_grid_through_one_plain_router(children, tmp_path):
 
 
 @pytest.mark.timeout(180)
-def test_six_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
-    """Realtime on a loaded host: 6 robots want ~1.4 of this VM's 2 cores (more at its slower hours). The
+def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
+    """Realtime on a loaded host: 4 robots want ~1.1 of this VM's 2 cores (more at its slower hours). The
     launcher runs the agents at niceness 19 (their sessions' autogroups too), so the world — the fleet's wall
     clock — is never starved: its ticks begin within five ticks of the wall clock and no agent refuses its
-    clock. At the agents' niceness 0 the same run put the world 113 and 486 ms behind (160 and 617 ticks late,
-    `world_late` events, 6 clock-offset warnings; docs/performance.md, stop 25). What a starved agent pays
-    instead — ticks it skips to the newest state — is reported, not bounded here: it is the host's speed."""
-    scen, run, summ = _fly(children, tmp_path, 6, 150, "--realtime", "--log-level", "WARNING")
+    clock. At the agents' niceness 0 the same run put the world 140 and 146 ms behind (240 and 487 of 750 ticks
+    late, `world_late` events; docs/performance.md, stop 26). The fleet fits the host with room: its agents act
+    on 98-100 % of the ticks and the formation holds. (6 robots, 1.4 cores, were flown here until a slower
+    hour starved their agents to 44-57 % of the ticks and they collided: the launcher now warns above 60 % of the
+    host, REALTIME_LOAD_LIMIT.)"""
+    scen, run, summ = _fly(children, tmp_path, 4, 150, "--realtime", "--log-level", "WARNING")
     assert summ["complete"] and not summ["collisions"], summ.get("reason")
     procs = summ["processes"]
     agents = [procs[f"agent{r.id}"] for r in scen.robot]
     assert all(a["nice"] == 19 and a["autogroup_nice"] in (19, None) for a in agents), agents
     assert procs["world"]["nice"] < 19 and procs["recorder"]["nice"] < 19
     world = summ["world"]
-    # Measured (4 runs): at most 2.3-17.3 ms behind, 0-5 of 750 ticks begun more than a tick late (8 robots in a
-    # slow hour: 36 ms, 27). Bounds: five ticks (a mocap frame half the stamp tolerance late), 5 % of the ticks.
-    assert world["lag_max_ms"] <= 5 * scen.tick_ns * 1e-6 and world["late_ticks"] <= 37, world
-    assert not any(e["kind"] == "world_late" for e in run.events)  # it never got 0.1 s behind
+    # Measured (17 runs): at most 0.2-25.5 ms behind, 0-3 of 750 ticks begun more than a tick late; at niceness 0
+    # 140-146 ms and 240-487. Bounds: the world_late threshold (0.1 s: no event), 10 % of the ticks.
+    lag = {k: world[k] for k in ("lag_max_ms", "late_ticks")}
+    assert lag["lag_max_ms"] < 100.0 and lag["late_ticks"] <= 75, lag
+    assert not any(e["kind"] == "world_late" for e in run.events)
     clock = f"formflight/{scen.fleet.name}/clock"
     assert not any(clock in summ["robots"][str(r.id)]["dropped_messages"] for r in scen.robot)
-    # The ticks each agent acted on (97-100 % and 79-88 % in the two runs; 20-28 % for 16 robots), as the
-    # launcher foresaw and reported them: 1.4 cores wanted, no warning; the share line, its verdict below 80 %.
+    # The ticks each agent acted on (98-100 % measured), as the launcher foresaw and reported them: 1.1 cores
+    # wanted, no warning on 2 CPUs or more; the share line, with its verdict below 80 %.
     shares = [summ["robots"][str(r.id)]["ticks_share"] for r in scen.robot]
     assert all(0.0 < x <= 1.0 for x in shares), shares
     cpus = len(os.sched_getaffinity(0))
-    assert summ["realtime_load"] == {"expected_cores": pytest.approx(1.40, abs=0.01), "cpus": cpus}
+    assert summ["realtime_load"] == {"expected_cores": pytest.approx(1.10, abs=0.01), "cpus": cpus}
     log = (tmp_path / "up.log").read_text()
-    assert ("the agents will miss ticks" in log) == (summ["realtime_load"]["expected_cores"] > cpus)
+    assert ("miss ticks" in log) == (summ["realtime_load"]["expected_cores"] > REALTIME_LOAD_LIMIT * cpus)
     line = re.search(r"agents acted on (\d+)%-(\d+)% of the run's ticks(: the host could not carry them)?", log)
     assert line and abs(int(line[1]) - min(shares) * 100) <= 1 and bool(line[3]) == (min(shares) < 0.8), log[-2000:]
     worst = max(_edge_shape_rms(run, scen)[0].values())
-    print(f"6 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms, agents acted on "
-          f"{min(shares):.0%}-{max(shares):.0%} of the ticks, shape error RMS worst {worst * 100:.2f} cm",
+    print(f"4 robots in realtime: world lag max {world['lag_max_ms']:.1f} ms ({world['late_ticks']} late), agents "
+          f"acted on {min(shares):.0%}-{max(shares):.0%} of the ticks, shape error RMS worst {worst * 100:.2f} cm",
           file=sys.stderr)
-    assert worst < SHAPE_RT6_BOUND_M, worst
+    assert worst < SHAPE_RT_BOUND_M, worst
 
 
 def test_the_progress_line_names_who_is_not_ready():

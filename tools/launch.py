@@ -65,8 +65,8 @@ from formflight.wire.messages import Clock
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 from formflight.world.vehicle_links import lockstep_overlap
 
-__all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "REALTIME_AGENT_NICE", "STAR_FROM_ROBOTS", "TOPOLOGIES",
-           "agent_nice", "expected_cores", "expected_load", "launch", "pinned_cpus", "topology_of",
+__all__ = ["CpuPlacer", "LaunchConfig", "PIN_MODES", "REALTIME_AGENT_NICE", "REALTIME_LOAD_LIMIT", "STAR_FROM_ROBOTS",
+           "TOPOLOGIES", "agent_nice", "expected_cores", "expected_load", "launch", "pinned_cpus", "topology_of",
            "write_json_atomic"]
 
 PIN_MODES = ("auto", "on", "off")
@@ -82,6 +82,10 @@ REALTIME_AGENT_NICE = 19
 # A follower's CPU in flight, core-s per fleet s (the lab plant, 3 neighbours: 0.128-0.161 at 4-64 robots in
 # lockstep, 0.107-0.120 at 8 in realtime; docs/performance.md): the unit of expected_load.
 AGENT_CORE_S_PER_FLEET_S = 0.13
+# Above this share of the host's CPUs a realtime fleet is near the host's limit: 6 robots (1.4 of 2 cores
+# expected) acted on 79-90 % of the ticks in one hour and on 44-57 % in a slower one (and collided); 4 robots
+# (1.1) on 98-100 % (docs/performance.md, stop 26). The launcher warns before the flight.
+REALTIME_LOAD_LIMIT = 0.6
 
 _TAIL_LINES = 40
 
@@ -316,6 +320,18 @@ def expected_cores(names: Sequence[str], robots: int) -> float:
     return AGENT_CORE_S_PER_FLEET_S * sum(expected_load(n, robots) for n in names)
 
 
+def _realtime_load_warning(robots: int, expected_cores: float, cpus: int) -> str | None:
+    """What the launcher says before a realtime flight that wants more than :data:`REALTIME_LOAD_LIMIT` of the
+    host's CPUs (None below)."""
+    if expected_cores <= REALTIME_LOAD_LIMIT * cpus:
+        return None
+    miss = ("will miss ticks" if expected_cores > cpus
+            else f"may miss ticks in a slower hour (over {REALTIME_LOAD_LIMIT:.0%} of the host)")
+    return (f"{robots} robots in realtime want about {expected_cores:.1f} cores and this host gives {cpus}: the "
+            f"agents {miss} and the formation may not hold (lockstep flies the same fleet at whatever speed the "
+            "host can)")
+
+
 class CpuPlacer:
     """Which CPU each pinned process gets, in the order they start. Round robin — unless the world overlaps
     its physics with the agents' tick (``world.vehicle_links.lockstep_overlap``): then it works while they
@@ -508,10 +524,9 @@ def launch(cfg: LaunchConfig) -> int:
     nice = agent_nice(cfg.agent_nice, lockstep)
     realtime_load = None if lockstep else {"expected_cores": round(expected_cores(names, len(scen.robot)), 2),
                                            "cpus": len(os.sched_getaffinity(0))}
-    if realtime_load and realtime_load["expected_cores"] > realtime_load["cpus"]:
-        print(f"formflight: {len(scen.robot)} robots in realtime want about {realtime_load['expected_cores']:.1f} "
-              f"cores and this host gives {realtime_load['cpus']}: the agents will miss ticks and the formation "
-              "may not hold (lockstep flies the same fleet at whatever speed the host can)", file=sys.stderr)
+    warning = realtime_load and _realtime_load_warning(len(scen.robot), **realtime_load)
+    if warning:
+        print(f"formflight: {warning}", file=sys.stderr)
 
     def spawn(name: str, args: list[str]) -> _Proc:
         return _spawn(name, args, logs, env, None if placer is None else placer.place(name),
