@@ -56,6 +56,7 @@ from formflight.shell.runtime import (
     endpoints_from_args,
     run_shell,
     scenario_from_args,
+    yield_cpu,
 )
 from formflight.shell.transport import Endpoints, declare_alive, watch_alive
 from formflight.wire.formation_change import FormationChange
@@ -411,10 +412,14 @@ def cli(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="formflight agent", description="one robot's agent process")
     add_process_args(ap)
     ap.add_argument("--id", type=int, required=True, help="robot id (1 = the leader)")
+    ap.add_argument("--nice", type=int, choices=range(20), default=0, metavar="0-19",
+                    help="run at this niceness, the session's autogroup too: a realtime agent on the world's host "
+                         "yields the CPU to the world, the fleet's clock (formflight up does it: --agent-nice)")
     a = ap.parse_args(argv)
     scen = scenario_from_args("formflight agent", a)
     if a.id not in scen.robot_ids:
         ap.error(f"--id {a.id}: the scenario has robots {scen.robot_ids}")
+    yield_cpu(a.nice)
     return main(AgentProcessConfig(scenario=scen, robot_id=a.id, endpoints=endpoints_from_args(a),
                                    log_level=a.log_level))
 

@@ -19,6 +19,7 @@ from formflight.wire.messages import MAP_MARKERS, MESSAGE_TYPES, Event, Recorded
 __all__ = [
     "CONFIRM_TIMEOUT_S",
     "MATH_THREADS_ENV",
+    "REALTIME_AGENT_NICE",
     "add_process_args",
     "add_transport_args",
     "add_scenario_args",
@@ -31,6 +32,7 @@ __all__ = [
     "setup_logging",
     "EventSink",
     "run_shell",
+    "yield_cpu",
 ]
 
 # A message stamped further ahead of the receiver's clock than this is refused ("in the future"); the
@@ -456,6 +458,32 @@ GIL_SWITCH_INTERVAL_S = 1e-4
 def share_the_gil() -> None:
     """Set :data:`GIL_SWITCH_INTERVAL_S` for this process (see its comment)."""
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+
+
+# In realtime the agents yield the CPU to the world (the physics is the fleet's wall clock), netem, the
+# recorder and the router: 8 robots on 2 cores put the world 71-1008 ms behind its clock at niceness 0
+# (past guard.clock_tolerance_s every agent refuses it), 1.7-2.1 ms at 19 (docs/performance.md, stop 25).
+REALTIME_AGENT_NICE = 19
+
+
+def yield_cpu(nice: int) -> None:
+    """Run this process at niceness ``nice`` (0-19), its session's autogroup too: with the kernel's autogroups
+    (most desktops, this project's VM) a process's niceness weighs only against its own session, so a process
+    in a session of its own yields to the others only by its autogroup's. Realtime agents on one host with the
+    world take :data:`REALTIME_AGENT_NICE` (``formflight up`` and the compose file do it for them;
+    docs/decisions.md)."""
+    import os
+
+    if not 0 <= nice <= 19:
+        raise ValueError(f"nice {nice!r}: an integer from 0 to 19")
+    if not nice:
+        return
+    os.nice(nice)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:  # no autogroups here (or no /proc): the process's niceness is the whole story
+        pass
 
 
 def run_shell(name: str, log_level: str, endpoints: Any, make: Callable[[Any, logging.Logger], Any]) -> int:

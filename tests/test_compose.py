@@ -74,6 +74,12 @@ def test_compose_has_one_service_per_process_and_robot():
     n = compose(ComposeConfig("formation", ("netem.success_prob=0.8",)))
     assert "netem" in n["services"] and "--require" in n["services"]["world"]["command"]
     assert n["services"]["world"]["command"][-2:] == ["--require", "netem"]
+    # realtime: the agents yield the host's CPUs to the world, as formflight up runs them; lockstep: not
+    rt = compose(ComposeConfig("formation", ('fleet.clock="realtime"',)))
+    for name, svc in rt["services"].items():
+        if name.startswith("agent-"):
+            assert svc["command"][-2:] == ["--nice", "19"], name
+            assert "--nice" not in c["services"][name]["command"], name
     # a scenario file that is not shipped is mounted into the containers
     f = compose(ComposeConfig(str(SCENARIOS / "single.toml")))
     assert set(f["services"]) == {"certs", "router", "world", "recorder", "agent-1"}

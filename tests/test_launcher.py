@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -138,6 +139,30 @@ def test_the_agents_yield_to_the_world_in_realtime_only():
     for bad in (-1, 20):
         with pytest.raises(ValueError, match="agent_nice"):
             agent_nice(bad, lockstep=False)
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_started_by_hand_yields_with_nice(children, tmp_path):
+    """``formflight agent --nice 19`` (what the compose file gives a realtime fleet's agents, and what a robot
+    started by hand on the world's host takes): the process and its session's autogroup at 19, read from the
+    kernel while it waits for its world; outside 0-19 refused by argparse, naming the flag."""
+    from formflight.shell.transport import free_tcp_port
+    from formflight.tools.launch import _niceness
+
+    log = tmp_path / "agent.log"
+    p = children.start(["-m", "formflight", "agent", "--scenario", "formation", "--id", "2", "--nice", "19",
+                        "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], log=log)
+    end = time.monotonic() + 40
+    while "ready" not in log.read_text(errors="replace"):
+        assert p.poll() is None and time.monotonic() < end, log.read_text()[-2000:]
+        time.sleep(0.05)
+    nice, group = _niceness(p.pid)
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    assert nice == min(19, base + 19) and group in (19, None), (nice, group)
+    p.send_signal(signal.SIGTERM)
+    r = subprocess.run([sys.executable, "-m", "formflight", "agent", "--scenario", "formation", "--id", "2",
+                        "--nice", "20"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--nice: invalid choice: 20" in r.stderr, r.stderr[-500:]
 
 
 def test_a_realtime_fleet_too_big_for_the_host_is_foreseen():

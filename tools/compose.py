@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formflight.shell.runtime import MATH_THREADS_ENV
+from formflight.shell.runtime import MATH_THREADS_ENV, REALTIME_AGENT_NICE
 from formflight.wire.scenario import Scenario, ScenarioError, load_scenario, scenario_path, shipped_scenarios
 
 __all__ = ["ComposeConfig", "compose", "compose_yaml", "cli", "health_cli", "IMAGE_ZENOH_DIR"]
@@ -129,10 +129,13 @@ def compose(cfg: ComposeConfig) -> dict[str, Any]:
     if scen.netem is not None:
         services["netem"] = base("netem", [*client("netem", "netem"), "--scenario", scen_arg, *sets],
                                  {"router": "service_healthy"}, scen_vol)
+    # A compose fleet shares one host's CPUs: in realtime its agents yield them to the world, the fleet's clock,
+    # as `formflight up` runs them (docs/decisions.md); in lockstep the world waits for every agent.
+    nice = ["--nice", str(REALTIME_AGENT_NICE)] if scen.fleet.clock == "realtime" else []
     for r in scen.robot:
         services[f"agent-{r.id}"] = base(
-            f"agent-{r.id}", [*client("agent", f"agent-{r.id}"), "--scenario", scen_arg, *sets, "--id", str(r.id)],
-            {"world": "service_healthy"}, scen_vol)
+            f"agent-{r.id}", [*client("agent", f"agent-{r.id}"), "--scenario", scen_arg, *sets, "--id", str(r.id),
+                              *nice], {"world": "service_healthy"}, scen_vol)
     out: dict[str, Any] = {"name": f"formflight-{fleet}", "services": services}
     volumes = ({cfg.runs: {}} if not cfg.runs.startswith(("/", ".")) else {}) | ({"certs": {}} if made else {})
     if volumes:

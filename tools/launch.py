@@ -58,7 +58,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from formflight.shell.lockstep import fleet_clock
-from formflight.shell.runtime import MATH_THREADS_ENV
+from formflight.shell.runtime import MATH_THREADS_ENV, REALTIME_AGENT_NICE, yield_cpu
 from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock
@@ -75,10 +75,6 @@ TOPOLOGIES = ("auto", "peers", "router")
 # less than the mesh (RTF +30 %: five star runs against three), at 16 and 32 the two were level
 # (docs/performance.md, stop 22).
 STAR_FROM_ROBOTS = 32
-# In realtime the agents yield the CPU to the world (the physics is the fleet's wall clock), netem, the
-# recorder and the router: 8 robots on 2 cores put the world 71-1008 ms behind its clock at niceness 0
-# (past guard.clock_tolerance_s every agent refuses it), 1.7-2.1 ms at 19 (docs/performance.md, stop 25).
-REALTIME_AGENT_NICE = 19
 # A follower's CPU in flight, core-s per fleet s (the lab plant, 3 neighbours: 0.128-0.161 at 4-64 robots in
 # lockstep, 0.107-0.120 at 8 in realtime; docs/performance.md): the unit of expected_load.
 AGENT_CORE_S_PER_FLEET_S = 0.13
@@ -371,13 +367,7 @@ def _child_setup(cpu: int | None, nice: int = 0) -> None:
     _die_with_parent()
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
-    if nice:
-        os.nice(nice)
-        try:
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
-        except OSError:  # no autogroups here (or no /proc): the process's niceness is the whole story
-            pass
+    yield_cpu(nice)
 
 
 def _niceness(pid: int) -> tuple[int | None, int | None]:
