@@ -164,10 +164,11 @@ def test_four_robots_fly_a_grid_through_one_plain_router(children, tmp_path):
 def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_path):
     """Realtime on a loaded host: 4 robots want ~1.1 of this VM's 2 cores (more at its slower hours). The
     launcher runs the agents at niceness 19 (their sessions' autogroups too), so the world — the fleet's wall
-    clock — is never starved: its ticks begin within five ticks of the wall clock and no agent refuses its
-    clock. At the agents' niceness 0 the same run put the world 140 and 146 ms behind (240 and 487 of 750 ticks
-    late, `world_late` events; docs/performance.md, stop 26). The fleet fits the host with room: its agents act
-    on 98-100 % of the ticks and the formation holds. (6 robots, 1.4 cores, were flown here until a slower
+    clock — is never starved: it stays within the world_late threshold (0.1 s) of the wall clock, fewer than
+    10 % of its ticks begin late, and no agent refuses its clock. At the agents' niceness 0 the same run put the
+    world 140 and 146 ms behind (240 and 487 of 750 ticks late, `world_late` events; docs/performance.md,
+    stop 26). The fleet fits the host with room: its agents act
+    on 92-100 % of the ticks and the formation holds. (6 robots, 1.4 cores, were flown here until a slower
     hour starved their agents to 44-57 % of the ticks and they collided: the launcher now warns above 60 % of the
     host, REALTIME_LOAD_LIMIT.)"""
     scen, run, summ = _fly(children, tmp_path, 4, 150, "--realtime", "--log-level", "WARNING")
@@ -184,7 +185,7 @@ def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_pa
     assert not any(e["kind"] == "world_late" for e in run.events)
     clock = f"formflight/{scen.fleet.name}/clock"
     assert not any(clock in summ["robots"][str(r.id)]["dropped_messages"] for r in scen.robot)
-    # The ticks each agent acted on (98-100 % measured), as the launcher foresaw and reported them: 1.1 cores
+    # The ticks each agent acted on (92-100 % measured), as the launcher foresaw and reported them: 1.1 cores
     # wanted, no warning on 2 CPUs or more; the share line, with its verdict below 80 %.
     shares = [summ["robots"][str(r.id)]["ticks_share"] for r in scen.robot]
     assert all(0.0 < x <= 1.0 for x in shares), shares
