@@ -148,14 +148,12 @@ def test_an_agent_started_by_hand_yields_with_nice(children, tmp_path):
     kernel while it waits for its world; outside 0-19 refused by argparse, naming the flag."""
     from formflight.shell.transport import free_tcp_port
     from formflight.tools.launch import _niceness
+    from tests.test_netns import _wait_line
 
     log = tmp_path / "agent.log"
     p = children.start(["-m", "formflight", "agent", "--scenario", "formation", "--id", "2", "--nice", "19",
                         "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], log=log)
-    end = time.monotonic() + 40
-    while "ready" not in log.read_text(errors="replace"):
-        assert p.poll() is None and time.monotonic() < end, log.read_text()[-2000:]
-        time.sleep(0.05)
+    _wait_line(log, "ready", 40, p)
     nice, group = _niceness(p.pid)
     base = os.getpriority(os.PRIO_PROCESS, 0)
     assert nice == min(19, base + 19) and group in (19, None), (nice, group)

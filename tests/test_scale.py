@@ -19,6 +19,7 @@ from formflight.tools.metrics import formation_shape, pair_shape_error
 from formflight.tools.rundata import load_run
 from formflight.tools.scenario_gen import ScenarioSpec, scenario_toml
 from formflight.wire.scenario import load_scenario
+from formflight.world.process import LATE_FIRST_S
 
 _NS = 1_000_000_000
 # Realtime is not repeatable to the digit: 4 robots' worst graph edge RMS 0.80-1.20 cm in 17 runs (the agents
@@ -167,10 +168,9 @@ def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_pa
     clock — is never starved: it stays within the world_late threshold (0.1 s) of the wall clock, fewer than
     10 % of its ticks begin late, and no agent refuses its clock. At the agents' niceness 0 the same run put the
     world 140 and 146 ms behind (240 and 487 of 750 ticks late, `world_late` events; docs/performance.md,
-    stop 26). The fleet fits the host with room: its agents act
-    on 92-100 % of the ticks and the formation holds. (6 robots, 1.4 cores, were flown here until a slower
-    hour starved their agents to 44-57 % of the ticks and they collided: the launcher now warns above 60 % of the
-    host, REALTIME_LOAD_LIMIT.)"""
+    stop 26). The fleet fits the host with room: its agents act on 92-100 % of the ticks and the formation
+    holds. (6 robots, 1.4 cores, were flown here until a slower hour starved their agents to 44-57 % of the
+    ticks and they collided: the launcher now warns above 60 % of the host, REALTIME_LOAD_LIMIT.)"""
     scen, run, summ = _fly(children, tmp_path, 4, 150, "--realtime", "--log-level", "WARNING")
     assert summ["complete"] and not summ["collisions"], summ.get("reason")
     procs = summ["processes"]
@@ -181,7 +181,7 @@ def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_pa
     # Measured (17 runs): at most 0.2-25.5 ms behind, 0-3 of 750 ticks begun more than a tick late; at niceness 0
     # 140-146 ms and 240-487. Bounds: the world_late threshold (0.1 s: no event), 10 % of the ticks.
     lag = {k: world[k] for k in ("lag_max_ms", "late_ticks")}
-    assert lag["lag_max_ms"] < 100.0 and lag["late_ticks"] <= 75, lag
+    assert lag["lag_max_ms"] < LATE_FIRST_S * 1e3 and lag["late_ticks"] <= 75, lag
     assert not any(e["kind"] == "world_late" for e in run.events)
     clock = f"formflight/{scen.fleet.name}/clock"
     assert not any(clock in summ["robots"][str(r.id)]["dropped_messages"] for r in scen.robot)

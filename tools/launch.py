@@ -311,8 +311,9 @@ def expected_load(name: str, robots: int) -> float:
 
 def expected_cores(names: Sequence[str], robots: int) -> float:
     """The CPU (cores) the launcher's processes ``names`` want at real time: :func:`expected_load` in agents
-    times :data:`AGENT_CORE_S_PER_FLEET_S` — 1.7 for 8 robots, 2.9 for 16. Above the host's CPUs a realtime
-    fleet's agents starve (16 on 2 cores acted on 20-28 % of the ticks; docs/performance.md, stop 25)."""
+    times :data:`AGENT_CORE_S_PER_FLEET_S` — 1.1 for 4 robots, 1.4 for 6, 2.9 for 16. Above
+    :data:`REALTIME_LOAD_LIMIT` of the host's CPUs a realtime fleet's agents may starve, above all of them they
+    do (16 on 2 cores acted on 20-28 % of the ticks; docs/performance.md, stops 25 and 26)."""
     return AGENT_CORE_S_PER_FLEET_S * sum(expected_load(n, robots) for n in names)
 
 
@@ -361,9 +362,8 @@ def agent_nice(cfg_nice: int | None, lockstep: bool) -> int:
 
 def _child_setup(cpu: int | None, nice: int = 0) -> None:
     """Child side of fork, before exec: dies with the launcher; runs on ``cpu`` alone when pinned (its
-    threads, Zenoh's among them, inherit it); at niceness ``nice``, its session's autogroup too (with the
-    kernel's autogroups, as on most desktops and this VM, a process's niceness weighs only against its
-    own session: each child starts one, so only the autogroup's niceness yields to the others)."""
+    threads, Zenoh's among them, inherit it); at niceness ``nice`` (:func:`shell.runtime.yield_cpu`: its session's
+    autogroup too, since each child starts a session of its own)."""
     _die_with_parent()
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
