@@ -3,10 +3,11 @@
 It joins the fleet as any process on the machine can (plain profile), follows the fleet clock, sniffs
 the real streams it needs (the leader's and robot 3's plans, robot 2's commands) and fires every case
 of issue 14's probe list at a scheduled fleet time, then a garbage flood for ``--flood-s`` seconds of
-wall time, then a corpus of generated messages (``--corpus FILE``: msgpack list of [key suffix,
-payload], made with hypothesis by the test). It writes what it sent, per case and per key, and the
-fleet-time progress before and during the flood to ``--report`` (JSON), and prints ``hostile ready``
-once subscribed (the readiness signal). Nothing here asserts: tests/test_hostile.py reads the run.
+wall time (at most FLOOD_MAX_FLEET_S of fleet time), then a corpus of generated messages (``--corpus
+FILE``: msgpack list of [key suffix, payload], made with hypothesis by the test). It writes what it sent,
+per case and per key, and the fleet-time progress before and during the flood to ``--report`` (JSON), and
+prints ``hostile ready`` once subscribed (the readiness signal). Nothing here asserts: tests/test_hostile.py
+reads the run.
 """
 
 from __future__ import annotations
@@ -42,6 +43,10 @@ _FLOWN = load_scenario("formation")  # the fleet it attacks (tests/test_hostile.
 SLOT = _FLOWN.plan_slot_ns  # done markers mark the radio's slots
 TOLERANCE = int(_FLOWN.guard.stamp_tolerance_ms * 1e6)  # a marker further ahead is refused (marker_ahead)
 FLOOD_AT_S = 11.0
+# Each phase after the schedule ends at its wall time or at this much fleet time, whichever comes first: in
+# lockstep a fast host runs the fleet at RTF 2-3, where the wall-timed phases outran the fleet's 27 s and the
+# corpus went out after the recorder had closed with the run (stop 27: 13 of its event/x never recorded).
+CLEAN_MAX_FLEET_S, FLOOD_MAX_FLEET_S = 2.0, 4.0
 FLOOD_KEYS = ["clock", "state/2", "cmd/3", "plan/4", "rx/2/plan/1", "ack/netem", "netem/config", "event/x"]
 
 
@@ -244,9 +249,9 @@ class Hostile:
                                                    session=lead.session).to_bytes())
         self.report["cases"][case] = dict(self.sent[case])
 
-    def flood(self, seconds: float, rate: float = 0.0) -> None:
-        """Random bytes round-robin on FLOOD_KEYS for ``seconds`` of wall time, at ``rate`` messages per
-        second in all (0: as fast as this process can)."""
+    def flood(self, seconds: float, rate: float = 0.0, max_fleet_s: float = FLOOD_MAX_FLEET_S) -> None:
+        """Random bytes round-robin on FLOOD_KEYS for ``seconds`` of wall time or ``max_fleet_s`` of fleet
+        time, whichever ends first, at ``rate`` messages per second in all (0: as fast as this process can)."""
         pool = [os.urandom(int(n)) for n in self.rng.integers(1, 200, 4096)]
         t_end = time.monotonic() + seconds
         n = 0
@@ -254,8 +259,9 @@ class Hostile:
         pubs = [self.s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys]
         counts = Counter()
         wall0, fleet0 = time.monotonic(), self.sniff.t_ns()
+        fleet_end = fleet0 + int(max_fleet_s * _S)
         burst = 64 if rate <= 0 else max(1, int(rate / 500))  # paced in bursts every 2 ms
-        while (now := time.monotonic()) < t_end:
+        while (now := time.monotonic()) < t_end and self.sniff.t_ns() < fleet_end:
             for _ in range(burst):
                 i = n % len(pubs)
                 pubs[i].put(pool[n % len(pool)])
@@ -285,6 +291,15 @@ def _wait_fleet(h: Hostile, t_s: float, timeout_s: float) -> None:
         time.sleep(0.002)
 
 
+def _measure_clean(h: Hostile, wall_s: float) -> dict[str, float]:
+    """Fleet time per wall time with nothing sent, for ``wall_s`` of wall time or CLEAN_MAX_FLEET_S of fleet
+    time, whichever ends first."""
+    w0, f0 = time.monotonic(), h.sniff.t_ns()
+    while time.monotonic() < w0 + wall_s and h.sniff.t_ns() < f0 + CLEAN_MAX_FLEET_S * _S:
+        time.sleep(0.005)
+    return {"wall_s": time.monotonic() - w0, "fleet_s": (h.sniff.t_ns() - f0) * 1e-9}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--connect", required=True)
@@ -306,16 +321,11 @@ def main(argv: list[str] | None = None) -> int:
                 h.fire(case)
             # clean reference: fleet time per wall second just before the flood
             _wait_fleet(h, FLOOD_AT_S - 0.1, 120)
-            w0, f0 = time.monotonic(), h.sniff.t_ns()
-            time.sleep(a.clean_s)
-            w1, f1 = time.monotonic(), h.sniff.t_ns()
-            h.report["clean"] = {"wall_s": w1 - w0, "fleet_s": (f1 - f0) * 1e-9}
+            h.report["clean"] = _measure_clean(h, a.clean_s)
             h.flood(a.flood_s, a.flood_rate)
-            w0, f0 = time.monotonic(), h.sniff.t_ns()  # and clean again just after, against drifting load
-            time.sleep(a.clean_s)
-            w1, f1 = time.monotonic(), h.sniff.t_ns()
-            h.report["clean_after"] = {"wall_s": w1 - w0, "fleet_s": (f1 - f0) * 1e-9}
+            h.report["clean_after"] = _measure_clean(h, a.clean_s)  # and just after, against drifting load
             h.corpus(corpus)
+            h.report["last_sent_fleet_s"] = h.sniff.t_ns() * 1e-9  # the test checks the run had not ended
         finally:
             for sub in h.subs:
                 sub.undeclare()

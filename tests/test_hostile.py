@@ -45,7 +45,9 @@ _NS = 1_000_000_000
 # lockstep traffic); formflight bench --only flood measures the curve up to flat out (docs/security.md).
 FLOOD_RATE = 2000
 FORMATION = SCENARIOS / "formation.toml"
-HOSTILE_SETS = ("netem.success_prob=1.0",)
+# The hover after the track 1 -> 4 s (the run 27 -> 30 s): on a host that flies this fleet at RTF 2-3 in lockstep
+# the hostile's last phase, bounded in fleet time (tests/hostile.py), ends by ~26 s; its shape window is unchanged.
+HOSTILE_SETS = ("netem.success_prob=1.0", "schedule.hover_s=4.0")
 
 # -------------------------------------------------------------------------------- the corpus
 _FIELDS = ["id", "seq", "t_ns", "tick", "epoch_ns", "mode", "thrust", "q_d", "w_d", "f", "p", "v", "q", "w",
@@ -324,6 +326,8 @@ def test_a_hostile_publisher_does_not_take_the_fleet_down(children, tmp_path):
     # process also holds what Zenoh reassembles of the seven 30 MB events sent back to back: 114-124 MB alone, 232 MB
     # once in a loaded suite (stop 19); keeping all seven would be ~70 MB of process + 210 MB.
     rec = _final(run, "recorder_end", "recorder")
+    # (everything the hostile sent went out while the fleet was running, so the record must hold it)
+    assert rep["last_sent_fleet_s"] < scen.duration_s - 1.0, (rep["last_sent_fleet_s"], scen.duration_s)
     assert rec["queue_peak_bytes"] < 1_000_000, rec["queue_peak_bytes"]
     assert rss.samples > 20 and rss.peak_mb < 270, rss.peak_mb
     rec_dropped = Counter()
