@@ -36,6 +36,7 @@ import numpy as np
 import zenoh
 
 from formflight.agent.core import AgentCore, StateEstimate
+from formflight.agent.tick_share import TickShare
 from formflight.shell.guard import plan_guard
 from formflight.shell.lockstep import (
     Liveliness,
@@ -173,6 +174,7 @@ class _Agent:
         self.plan_ages_ms: list[float] = []  # age of each neighbour plan when it reached the core
         self.cmd_seq = 0
         self.ticks_run = 0
+        self.tick_share = TickShare()  # realtime: the ticks this agent acts on, judged per second as it flies
         self.cpu0: tuple[float, float, int] | None = None
         # The main thread's CPU in flight by what it did (thread_time_ns, ~0.3 µs a reading, 6 a tick): the
         # inputs (waking, decoding, handling), the plan guard, the core's tick and publishing (issue 11).
@@ -375,6 +377,8 @@ class _Agent:
                 split.update(dict.fromkeys(_SPLIT, 0))
             self._run_tick(t_ns, est)
             self.ticks_run += 1
+            if not self.lockstep:
+                self._judge_share(t_ns)
             if t_ns >= end_ns:
                 break
         us = self.core.solve_times_us()
@@ -383,12 +387,26 @@ class _Agent:
                          refused=dict(self.rejects.reasons), plans_refused=self.guard.counts(),
                          phase=self.core.fsm.phase.value, plans_received=len(self.plan_ages_ms),
                          cpu_s=time.process_time(), ticks=self.ticks_run, **self._flight_cpu(),
+                         **({} if self.lockstep else self.tick_share.figures()),
                          **self.core.end_figures(),
                          plan_age_ms={"p50": float(np.percentile(ages, 50)), "p99": float(np.percentile(ages, 99)),
                                       "max": float(ages.max())})
         self.events.confirm_recorded()  # the shutdown handshake: agent_end is in the record before we go
         return 0
 
+    def _judge_share(self, t_ns: int) -> None:
+        """Realtime: say as it happens when this agent acts on too few of the fleet's ticks (agent.tick_share)."""
+        for kind, details in self.tick_share.note(t_ns // self.s.tick_ns):
+            self.events.emit(t_ns, kind, **details)
+            if kind == "ticks_missed":
+                self.log.warning("acted on %.0f%% of the ticks in the last %.1f s: this host is not carrying "
+                                 "the agent (it acts on the newest state and skips the rest)", details["share"] * 100,
+                                 details["window_ticks"] * self.s.tick_ns * 1e-9)
+            else:
+                self.log.warning("back on >= %.0f%% of the ticks after %.1f s starved (worst %.0f%%)",
+                                 self.tick_share.starved * 100,
+                                 details["windows"] * details["window_ticks"] * self.s.tick_ns * 1e-9,
+                                 details["worst_share"] * 100)
 
     def _flight_cpu(self) -> dict[str, float]:
         """CPU from the first tick to the last: the whole process (Zenoh's threads too) and the main

@@ -538,3 +538,57 @@ def test_chaos_realtime_a_killed_agent_lands_and_the_others_fly_on(children, tmp
 @pytest.mark.parametrize("seed", [1, 2, 11])  # 11 kills the leader
 def test_chaos_realtime_more_seeds(children, tmp_path, seed):
     _chaos(children, tmp_path, seed=seed)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+def test_a_frozen_agent_says_so_while_it_happens_and_flies_on(children, tmp_path):
+    """Realtime: robot 4's computer freezes for 0.6 s in the track (its agent's process SIGSTOPped, Zenoh's threads
+    and all, then SIGCONTed) — the extreme of a starved agent, which acts on the newest state and skips the rest.
+    It says so while it happens, not only in its end figures: a ``ticks_missed`` event (agent.tick_share) as the
+    first second of fleet time it acted on fewer than 80 % of the ticks closes, ``ticks_regained`` once it is back,
+    each once. A 0.6 s freeze leaves at most 0.7 of the ticks in one of the two 1 s windows it spans. Its vehicle's
+    firmware levels and descends after 0.25 s without a command until the next one comes; nobody touches."""
+    scen_sets = ('fleet.clock="realtime"', "leader.duration_s=8")
+    scen = load_scenario(FORMATION, list(scen_sets))
+    victim, t_freeze, freeze_s = 4, scen.leader.start_s + 2.0, 0.6
+    launcher, out, log = _up(children, tmp_path, "frozen", scen_sets)
+    endpoint = wait_for_file(out / "endpoint", 60, launcher)
+    _wait_fleet_time_formation(endpoint, t_freeze, 90)
+    pid = next(k for k in _children_of(launcher.pid) if f"--id {victim} " in _cmdline(k) + " ")
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(freeze_s)  # the freeze itself (realtime: 0.6 s of fleet time too)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    rc = launcher.wait(timeout=120)
+    assert rc == 0, log.read_text()[-4000:]
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["complete"] is True and not summ["collisions"], (summ["reason"], summ["collisions"])
+    run = load_run(out)
+    mine = [e for e in run.events if e["source"] == f"agent/{victim}" and e["kind"].startswith("ticks_")]
+    assert [e["kind"] for e in mine] == ["ticks_missed", "ticks_regained"], mine
+    missed, regained = (e["details"] for e in mine)
+    assert missed["share"] <= 1.0 - freeze_s / 2 + 0.01 and missed["window_ticks"] == 100, missed
+    # Said as the freeze's window closed (within 2 s of it), not at the end of the run.
+    t_said = mine[0]["t_ns"] * 1e-9
+    assert t_freeze <= t_said <= t_freeze + freeze_s + 2.0, (t_freeze, t_said)
+    assert 1 <= regained["windows"] <= 2 and regained["worst_share"] <= missed["share"], (missed, regained)
+    end = next(e["details"] for e in run.events if e["kind"] == "agent_end" and e["source"] == f"agent/{victim}")
+    assert end["starved_windows"] == regained["windows"] and end["worst_window_share"] == regained["worst_share"]
+    assert "this host is not carrying the agent" in (out / "logs" / f"agent{victim}.log").read_text()
+    # The freeze costs its robot a sag against the others (the firmware's failsafe descends for what is left of the
+    # 0.6 s after 0.25 s: 3.8-5.2 cm in four runs; the bound 1.5x that), not a fall; nobody comes near it.
+    t = run.truth_t[victim]
+    for j in scen.robot_ids:
+        t = np.intersect1d(t, run.truth_t[j])
+    z = {j: run.truth_p[j][np.isin(run.truth_t[j], t), 2] for j in scen.robot_ids}
+    dz = z[victim] - np.mean([z[j] for j in scen.robot_ids if j != victim], axis=0)  # its height in the formation
+    ts = t * 1e-9
+    before, during = (ts >= t_freeze - 0.5) & (ts < t_freeze), (ts >= t_freeze) & (ts <= t_freeze + 2.0)
+    sag = float(np.mean(dz[before]) - dz[during].min())
+    others = min_pair_distances(run, int(t_freeze * _NS))
+    print(f"frozen agent {victim}: said {missed} at {t_said:.2f} s, back {regained}; its vehicle sagged "
+          f"{sag * 100:.1f} cm against the others; closest pair after (m) {min(others.values()):.3f}", file=sys.stderr)
+    assert 0.0 < sag < 0.08, sag
+    assert min(others.values()) >= scen.min_separation_m, others

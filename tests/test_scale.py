@@ -189,6 +189,14 @@ def test_four_robots_in_realtime_the_world_keeps_the_wall_clock(children, tmp_pa
     # wanted, no warning on 2 CPUs or more; the share line, with its verdict below 80 %.
     shares = [summ["robots"][str(r.id)]["ticks_share"] for r in scen.robot]
     assert all(0.0 < x <= 1.0 for x in shares), shares
+    # ... and judged per second as they flew (agent.tick_share): a ticks_missed event for each starved episode
+    # (tests/test_hostile.py freezes an agent to see one), every whole second of the run judged.
+    for r in scen.robot:
+        end = next(e["details"] for e in run.events if e["kind"] == "agent_end" and e["source"] == f"agent/{r.id}")
+        said = [e["kind"] for e in run.events if e["source"] == f"agent/{r.id}" and e["kind"].startswith("ticks_")]
+        assert end["share_windows"] == scen.duration_ns // scen.tick_ns // 100, end
+        missed = said.count("ticks_missed")
+        assert (missed == 0) == (end["starved_windows"] == 0) and missed <= end["starved_windows"], (said, end)
     cpus = len(os.sched_getaffinity(0))
     assert summ["realtime_load"] == {"expected_cores": pytest.approx(1.10, abs=0.01), "cpus": cpus}
     log = (tmp_path / "up.log").read_text()

@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from formflight.agent.tick_share import STARVED_SHARE
 from formflight.shell.lockstep import fleet_clock
 from formflight.shell.runtime import MATH_THREADS_ENV, REALTIME_AGENT_NICE, yield_cpu
 from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
@@ -761,4 +762,5 @@ def _print_summary(summ: dict) -> None:
         shares = [r["ticks_share"] for r in summ.get("robots", {}).values() if "ticks_share" in r]
         if shares:  # a starved realtime agent acts on the newest state only: it skips ticks
             print(f"agents acted on {min(shares):.0%}-{max(shares):.0%} of the run's ticks"
-                  + (": the host could not carry them in realtime" if min(shares) < 0.8 else ""), file=sys.stderr)
+                  + (": the host could not carry them in realtime" if min(shares) < STARVED_SHARE else ""),
+                  file=sys.stderr)
