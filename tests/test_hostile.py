@@ -570,9 +570,10 @@ def test_a_frozen_agent_says_so_while_it_happens_and_flies_on(children, tmp_path
     assert [e["kind"] for e in mine] == ["ticks_missed", "ticks_regained"], mine
     missed, regained = (e["details"] for e in mine)
     assert missed["share"] <= 1.0 - freeze_s / 2 + 0.01 and missed["window_ticks"] == 100, missed
-    # Said as the freeze's window closed (within 2 s of it), not at the end of the run.
+    # Said as the freeze's window closed, not at the end of the run: a window starved by it begins before the freeze
+    # ends, so it closes within 1 s of that (and a tick to act on; 1.0 s after the freeze began, measured).
     t_said = mine[0]["t_ns"] * 1e-9
-    assert t_freeze <= t_said <= t_freeze + freeze_s + 2.0, (t_freeze, t_said)
+    assert t_freeze < t_said <= t_freeze + freeze_s + 1.0 + 0.02, (t_freeze, t_said)
     assert 1 <= regained["windows"] <= 2 and regained["worst_share"] <= missed["share"], (missed, regained)
     end = next(e["details"] for e in run.events if e["kind"] == "agent_end" and e["source"] == f"agent/{victim}")
     assert end["starved_windows"] == regained["windows"] and end["worst_window_share"] == regained["worst_share"]
