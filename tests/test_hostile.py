@@ -578,8 +578,12 @@ def test_a_frozen_agent_says_so_while_it_happens_and_flies_on(children, tmp_path
     end = next(e["details"] for e in run.events if e["kind"] == "agent_end" and e["source"] == f"agent/{victim}")
     assert end["starved_windows"] == regained["windows"] and end["worst_window_share"] == regained["worst_share"]
     assert "this host is not carrying the agent" in (out / "logs" / f"agent{victim}.log").read_text()
+    text = log.read_text()  # and formflight up said it as it happened, from the event
+    said = f"formflight: agent/{victim} acted on {missed['share']:.0%} of the ticks of the 1 s to "
+    assert said in text, text[-3000:]
+    assert f"formflight: agent/{victim} back on the ticks at " in text, text[-3000:]
     # The freeze costs its robot a sag against the others (the firmware's failsafe descends for what is left of the
-    # 0.6 s after 0.25 s: 3.8-5.2 cm in four runs; the bound 1.5x that), not a fall; nobody comes near it.
+    # 0.6 s after 0.25 s: 3.8-6.1 cm in six runs; the bound 1.5x that), not a fall; nobody comes near it.
     t = run.truth_t[victim]
     for j in scen.robot_ids:
         t = np.intersect1d(t, run.truth_t[j])
@@ -591,5 +595,5 @@ def test_a_frozen_agent_says_so_while_it_happens_and_flies_on(children, tmp_path
     others = min_pair_distances(run, int(t_freeze * _NS))
     print(f"frozen agent {victim}: said {missed} at {t_said:.2f} s, back {regained}; its vehicle sagged "
           f"{sag * 100:.1f} cm against the others; closest pair after (m) {min(others.values()):.3f}", file=sys.stderr)
-    assert 0.0 < sag < 0.08, sag
+    assert 0.0 < sag < 0.09, sag
     assert min(others.values()) >= scen.min_separation_m, others

@@ -62,7 +62,7 @@ from formflight.shell.lockstep import fleet_clock
 from formflight.shell.runtime import MATH_THREADS_ENV, REALTIME_AGENT_NICE, yield_cpu
 from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
 from formflight.wire.keys import Keys
-from formflight.wire.messages import Clock
+from formflight.wire.messages import Clock, Event
 from formflight.wire.scenario import Scenario, load_scenario, scenario_path
 from formflight.world.vehicle_links import lockstep_overlap
 
@@ -205,6 +205,11 @@ class _Progress:
             frac = min(1.0, t_s / self.total_s)
             bar = "#" * int(frac * 30)
             sys.stderr.write(f"\r\x1b[K[{bar:<30}] {t_s:6.2f} / {self.total_s:.2f} s fleet time")
+        sys.stderr.flush()
+
+    def say(self, line: str) -> None:
+        """A line of its own above the bar (which the next update draws again)."""
+        sys.stderr.write(("\r\x1b[K" if self.enabled else "") + line + "\n")
         sys.stderr.flush()
 
     def close(self) -> None:
@@ -598,6 +603,9 @@ def launch(cfg: LaunchConfig) -> int:
         import zenoh
 
         sub = session.declare_subscriber(keys.clock, zenoh.handlers.RingChannel(16))
+        # Realtime: an agent the host does not carry says so as it happens (agent.tick_share); said here too.
+        starved = None if lockstep else session.declare_subscriber(keys.event("agent/*"),
+                                                                    zenoh.handlers.RingChannel(64))
         reported: set[str] = set()
         starting = [p for p in procs if p.token is not None]
         last_rss = 0.0
@@ -611,6 +619,9 @@ def launch(cfg: LaunchConfig) -> int:
                 t_first_tick = time.monotonic()
             waiting = [p.name for p in starting if p.token not in seen] if t_first_tick is None else []
             progress.update(t_fleet, waiting, len(starting))
+            if starved is not None:
+                for line in _starvation_lines(starved, keys, scen.tick_ns * 1e-9):
+                    progress.say(line)
             if time.monotonic() - last_rss >= 1.0:
                 last_rss = time.monotonic()
                 _sample_procs(procs)
@@ -645,6 +656,8 @@ def launch(cfg: LaunchConfig) -> int:
         progress.update(fleet_s())
         progress.close()
         sub.undeclare()
+        if starved is not None:
+            starved.undeclare()
         _sample_procs(procs)
         for p in procs:
             p.ready_at = seen.get(p.token or "")
@@ -734,6 +747,32 @@ def _finish_summary(out: Path, scen: Scenario, status: int, reasons: list[str], 
     if reasons:
         print(f"formflight: run incomplete: {summ['reason']}", file=sys.stderr)
     return status
+
+
+def _starvation_lines(sub: Any, keys: Keys, tick_s: float) -> list[str]:
+    """The ``ticks_missed`` / ``ticks_regained`` events that came in, one line each; an event whose source is not
+    its key's (anyone may publish there without the access control) or that does not decode is not believed."""
+    out = []
+    while (sample := sub.try_recv()) is not None:
+        source = str(sample.key_expr).removeprefix(keys.event(""))
+        try:
+            e = Event.from_bytes(bytes(sample.payload.to_bytes()))
+        except ValueError:
+            continue
+        d, t_s = e.details, e.t_ns * 1e-9
+        if e.source != source or e.kind not in ("ticks_missed", "ticks_regained"):
+            continue
+        try:
+            window_s = float(d["window_ticks"]) * tick_s
+            if e.kind == "ticks_missed":
+                out.append(f"formflight: {source} acted on {float(d['share']):.0%} of the ticks of the "
+                           f"{window_s:.0f} s to {t_s:.1f} s fleet time: this host is not carrying it in realtime")
+            else:
+                out.append(f"formflight: {source} back on the ticks at {t_s:.1f} s fleet time after "
+                           f"{int(d['windows']) * window_s:.0f} s short of them (worst {float(d['worst_share']):.0%})")
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
 
 
 def _report_death(p: _Proc, consequence: str) -> None:
