@@ -567,23 +567,31 @@ def test_a_frozen_agent_says_so_while_it_happens_and_flies_on(children, tmp_path
     assert summ["complete"] is True and not summ["collisions"], (summ["reason"], summ["collisions"])
     run = load_run(out)
     mine = [e for e in run.events if e["source"] == f"agent/{victim}" and e["kind"].startswith("ticks_")]
-    assert [e["kind"] for e in mine] == ["ticks_missed", "ticks_regained"], mine
-    missed, regained = (e["details"] for e in mine)
+    # The episode of the freeze: its first starved window begins at most 1 s before the freeze and before its end.
+    # (A slow hour may starve a window elsewhere too — the 4-robot formation's agents act on 92-100 % of the ticks in
+    # realtime — so the episodes elsewhere are allowed, each a ticks_missed then a ticks_regained.)
+    k = next(k for k, e in enumerate(mine) if e["kind"] == "ticks_missed"
+             and t_freeze - 1.0 <= e["details"]["from_tick"] * scen.tick_ns * 1e-9 < t_freeze + freeze_s)
+    assert [e["kind"] for e in mine[k:k + 2]] == ["ticks_missed", "ticks_regained"], mine
+    assert all(e["kind"] == ("ticks_missed", "ticks_regained")[i % 2] for i, e in enumerate(mine)), mine
+    missed, regained = (e["details"] for e in mine[k:k + 2])
     assert missed["share"] <= 1.0 - freeze_s / 2 + 0.01 and missed["window_ticks"] == 100, missed
     # Said as the freeze's window closed, not at the end of the run: a window starved by it begins before the freeze
     # ends, so it closes within 1 s of that (and a tick to act on; 1.0 s after the freeze began, measured).
-    t_said = mine[0]["t_ns"] * 1e-9
+    t_said = mine[k]["t_ns"] * 1e-9
     assert t_freeze < t_said <= t_freeze + freeze_s + 1.0 + 0.02, (t_freeze, t_said)
     assert 1 <= regained["windows"] <= 2 and regained["worst_share"] <= missed["share"], (missed, regained)
     end = next(e["details"] for e in run.events if e["kind"] == "agent_end" and e["source"] == f"agent/{victim}")
-    assert end["starved_windows"] == regained["windows"] and end["worst_window_share"] == regained["worst_share"]
+    ended = sum(e["details"]["windows"] for e in mine if e["kind"] == "ticks_regained")  # (one may last to the end)
+    assert end["starved_windows"] == ended if len(mine) % 2 == 0 else end["starved_windows"] > ended, (end, mine)
+    assert end["worst_window_share"] <= regained["worst_share"], (end, regained)
     assert "this host is not carrying the agent" in (out / "logs" / f"agent{victim}.log").read_text()
     text = log.read_text()  # and formflight up said it as it happened, from the event
     said = f"formflight: agent/{victim} acted on {missed['share']:.0%} of the ticks of the 1 s to "
     assert said in text, text[-3000:]
     assert f"formflight: agent/{victim} back on the ticks at " in text, text[-3000:]
     # The freeze costs its robot a sag against the others (the firmware's failsafe descends for what is left of the
-    # 0.6 s after 0.25 s: 3.8-6.1 cm in six runs; the bound 1.5x that), not a fall; nobody comes near it.
+    # 0.6 s after 0.25 s: 2.9-6.1 cm in seven runs; the bound 1.5x the most), not a fall; nobody comes near it.
     t = run.truth_t[victim]
     for j in scen.robot_ids:
         t = np.intersect1d(t, run.truth_t[j])
