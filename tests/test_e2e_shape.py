@@ -17,7 +17,7 @@ import pytest
 
 from formflight.shell.transport import Endpoints
 from formflight.tools import report
-from formflight.tools.change import publish_change
+from formflight.tools.change import Change, publish_changes
 from formflight.tools.metrics import (
     formation_shape,
     formation_target,
@@ -137,8 +137,10 @@ def test_run_time_change_under_loss(children, tmp_path):
     out, proc = _start(children, tmp_path, "rho04", ov)
     ep = Endpoints(connect=(wait_for_file(out / "endpoint", 60, proc),), mode="client")
     bad = dict(_SWAPPED, **{"3": _SWAPPED["2"]})  # robots 2 and 3 asked for the same point
-    publish_change(ep, "formation", _T_CHANGE_S, _TRANSITION_S, bad, after_s=1.0)
-    publish_change(ep, "formation", _T_CHANGE_S, _TRANSITION_S, _SWAPPED, after_s=1.2)
+    # The two back to back from one session: one after the other, the second arrived 0.12 s short of its 0.5 s lead
+    # on a host that ran this fleet at RTF ~3 (two sessions' start-ups and routes, 2.9 s of fleet time).
+    publish_changes(ep, "formation", [Change(_T_CHANGE_S, _TRANSITION_S, bad), Change(_T_CHANGE_S, _TRANSITION_S,
+                                                                                     _SWAPPED)], after_s=1.0)
     scen, run = _finish(tmp_path, "rho04", out, proc, ov)
     refused = _events(run, "formation_change_refused")
     assert {ev["source"] for ev in refused} == {"agent/1", "agent/2", "agent/3", "agent/4"}

@@ -20,14 +20,24 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 from formflight.shell.runtime import add_transport_args, endpoints_from_args
 from formflight.shell.transport import Endpoints, open_session
 from formflight.wire.keys import Keys
 from formflight.wire.messages import Clock, FormationChangeRequest, WireError
 
-__all__ = ["publish_change", "cli"]
+__all__ = ["Change", "publish_change", "publish_changes", "cli"]
+
+
+class Change(NamedTuple):
+    """One change to publish: ``at_s`` a fleet time in s, or ``"+d"``: d s after the fleet clock passed ``after_s``."""
+
+    at_s: float | str
+    transition_s: float
+    shape: dict[str, Any]
+    confidence: Any = None
+    graph: dict[str, Any] | None = None
 
 
 def publish_change(endpoints: Endpoints, fleet: str, at_s: float | str, transition_s: float,
@@ -35,6 +45,16 @@ def publish_change(endpoints: Endpoints, fleet: str, at_s: float | str, transiti
                    after_s: float | None = None, timeout_s: float = 60.0, sender: int = 0) -> FormationChangeRequest:
     """Publish one ``formation/change`` (``at_s`` a fleet time in s, or ``"+d"``: d s after the fleet
     clock passed ``after_s``); returns what was sent. Raises TimeoutError if the clock never gets there."""
+    return publish_changes(endpoints, fleet, [Change(at_s, transition_s, shape, confidence, graph)], after_s,
+                           timeout_s, sender)[0]
+
+
+def publish_changes(endpoints: Endpoints, fleet: str, changes: Sequence[Change], after_s: float | None = None,
+                    timeout_s: float = 60.0, sender: int = 0) -> list[FormationChangeRequest]:
+    """Publish ``changes`` on ``formation/change`` in order, back to back from one session (Zenoh keeps the
+    order of one publisher's puts), once the fleet clock has passed ``after_s``: a lockstep fleet on a fast host
+    moves seconds of fleet time while a session opens and its routes settle, so several changes meant for one
+    moment go together. Each is checked here first; returns what was sent."""
     keys = Keys(fleet)
     now = [0]
     seen = threading.Event()
@@ -52,16 +72,21 @@ def publish_change(endpoints: Endpoints, fleet: str, at_s: float | str, transiti
         pub = session.declare_publisher(keys.formation_change)
         if after_s is not None and not seen.wait(timeout_s):
             raise TimeoutError(f"the fleet clock of {fleet!r} did not pass {after_s} s within {timeout_s} s")
-        start = float(at_s[1:]) + now[0] * 1e-9 if isinstance(at_s, str) and at_s.startswith("+") else float(at_s)
-        req = FormationChangeRequest(id=sender, t_ns=now[0], t_s=start, transition_s=float(transition_s),
-                                     shape={str(k): tuple(v) for k, v in shape.items()}, confidence=confidence,
-                                     graph=graph)
-        FormationChangeRequest.from_bytes(req.to_bytes())  # refuse a malformed one here, not at the agents
-        time.sleep(0.3)  # let the routes to the agents settle before the one put
-        pub.put(req.to_bytes())
+        reqs = []
+        for ch in changes:
+            at = ch.at_s
+            start = float(at[1:]) + now[0] * 1e-9 if isinstance(at, str) and at.startswith("+") else float(at)
+            req = FormationChangeRequest(id=sender, t_ns=now[0], t_s=start, transition_s=float(ch.transition_s),
+                                         shape={str(k): tuple(v) for k, v in ch.shape.items()},
+                                         confidence=ch.confidence, graph=ch.graph)
+            FormationChangeRequest.from_bytes(req.to_bytes())  # refuse a malformed one here, not at the agents
+            reqs.append(req)
+        time.sleep(0.3)  # let the routes to the agents settle before the puts
+        for req in reqs:
+            pub.put(req.to_bytes())
         time.sleep(0.3)
         sub.undeclare()
-    return req
+    return reqs
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
