@@ -185,3 +185,45 @@ def test_a_realtime_fleet_too_big_for_the_host_is_foreseen():
     assert warn(4) is None
     assert "may miss ticks in a slower hour (over 60% of the host)" in warn(6) and "1.4 cores" in warn(6)
     assert "will miss ticks" in warn(16) and "2.9 cores and this host gives 2" in warn(16)
+
+
+@pytest.mark.timeout(60)
+def test_the_launcher_says_a_starved_agents_events_and_believes_no_forged_one():
+    """formflight up's live lines from agent.tick_share's events (tools.launch._starvation_lines), through a real
+    Zenoh session: an agent's own event is said; one whose source is not its key's (anyone may publish there in the
+    plain profile), one that does not decode, and other kinds are not. Each batch goes out in order, the forged
+    ones first, until the lines of the real ones come back."""
+    import zenoh
+
+    from formflight.shell.transport import free_tcp_port, loopback_endpoint
+    from formflight.tools.launch import _starvation_lines
+    from formflight.wire.messages import Event
+
+    keys, ep = Keys("t-starved"), loopback_endpoint(free_tcp_port())
+    missed = Event(t_ns=8_000_000_000, kind="ticks_missed", source="agent/4",
+                   details={"share": 0.38, "from_tick": 700, "window_ticks": 100})
+    batch = [("agent/4", Event(t_ns=8_000_000_000, kind="ticks_missed", source="agent/3",  # forged source
+                               details={"share": 0.01, "from_tick": 700, "window_ticks": 100}).to_bytes()),
+             ("agent/4", b"\xc1 not msgpack"),
+             ("agent/2", Event(t_ns=1, kind="collision", source="agent/2", details={"robots": [2, 3]}).to_bytes()),
+             ("agent/2", Event(t_ns=1, kind="ticks_missed", source="agent/2", details={"share": "x"}).to_bytes()),
+             ("agent/4", missed.to_bytes()),
+             ("agent/4", Event(t_ns=9_000_000_000, kind="ticks_regained", source="agent/4",
+                               details={"worst_share": 0.38, "windows": 1, "from_tick": 700,
+                                        "window_ticks": 100}).to_bytes())]
+    said = ["formflight: agent/4 acted on 38% of the ticks of the 1 s to 8.0 s fleet time: this host is not carrying "
+            "it in realtime",
+            "formflight: agent/4 back on the ticks at 9.0 s fleet time after 1 s short of them (worst 38%)"]
+    lines: list[str] = []
+    with open_session(Endpoints(listen=(ep,))) as launcher, open_session(Endpoints(connect=(ep,))) as anyone:
+        sub = launcher.declare_subscriber(keys.event("agent/*"), zenoh.handlers.RingChannel(64))
+        end = time.monotonic() + 20
+        # until three batches are back (the first may come in part, as the route comes up), every one in order
+        while lines.count(said[1]) < 3 and time.monotonic() < end:
+            for src, payload in batch:
+                anyone.put(keys.event(src), payload)
+            time.sleep(0.05)
+            lines += _starvation_lines(sub, keys, 0.01)
+        sub.undeclare()
+    whole = lines[lines.index(said[0]):]  # the batches that came whole, in order
+    assert set(lines) <= set(said) and whole.count(said[1]) >= 2 and whole == said * (len(whole) // 2), lines
