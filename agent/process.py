@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 
 from formflight.agent.core import AgentCore, StateEstimate
-from formflight.agent.tick_share import TickShare
+from formflight.agent.tick_share import TICKS_MISSED, TickShare
 from formflight.shell.guard import plan_guard
 from formflight.shell.lockstep import (
     Liveliness,
@@ -398,7 +398,7 @@ class _Agent:
         """Realtime: say as it happens when this agent acts on too few of the fleet's ticks (agent.tick_share)."""
         for kind, details in self.tick_share.note(t_ns // self.s.tick_ns):
             self.events.emit(t_ns, kind, **details)
-            if kind == "ticks_missed":
+            if kind == TICKS_MISSED:
                 self.log.warning("acted on %.0f%% of the ticks in the last %.1f s: this host is not carrying "
                                  "the agent (it acts on the newest state and skips the rest)", details["share"] * 100,
                                  details["window_ticks"] * self.s.tick_ns * 1e-9)

@@ -10,12 +10,13 @@ computer cannot keep up and since when: a ``ticks_missed`` event when a window o
 
 from __future__ import annotations
 
-__all__ = ["STARVED_SHARE", "SHARE_WINDOW_TICKS", "TickShare"]
+__all__ = ["STARVED_SHARE", "SHARE_WINDOW_TICKS", "TICKS_MISSED", "TICKS_REGAINED", "TickShare"]
 
 # Below this share of a window's ticks the host is not carrying the agent (the launcher's verdict on the whole
 # run uses the same figure).
 STARVED_SHARE = 0.8
 SHARE_WINDOW_TICKS = 100  # 1 s of fleet time at the paper's 100 Hz control
+TICKS_MISSED, TICKS_REGAINED = "ticks_missed", "ticks_regained"  # the event kinds
 
 
 class TickShare:
@@ -63,7 +64,7 @@ class TickShare:
             self.worst_share = min(self.worst_share, share)
             if self._episode is None:
                 self._episode = [from_tick, share, 1]
-                return [("ticks_missed", {"share": share, "from_tick": from_tick, "window_ticks": self.window})]
+                return [(TICKS_MISSED, {"share": share, "from_tick": from_tick, "window_ticks": self.window})]
             ep = self._episode
             ep[1], ep[2] = min(ep[1], share), ep[2] + 1
             return []
@@ -71,7 +72,7 @@ class TickShare:
             return []
         start, worst, n = self._episode
         self._episode = None
-        return [("ticks_regained", {"worst_share": worst, "windows": n, "from_tick": start,
+        return [(TICKS_REGAINED, {"worst_share": worst, "windows": n, "from_tick": start,
                                     "window_ticks": self.window})]
 
     def figures(self) -> dict[str, float | int]:

@@ -223,7 +223,7 @@ def test_the_launcher_says_a_starved_agents_events_and_believes_no_forged_one():
             for src, payload in batch:
                 anyone.put(keys.event(src), payload)
             time.sleep(0.05)
-            lines += _starvation_lines(sub, keys, 0.01)
+            lines += _starvation_lines(sub, 0.01)
         sub.undeclare()
     whole = lines[lines.index(said[0]):]  # the batches that came whole, in order
     assert set(lines) <= set(said) and whole.count(said[1]) >= 2 and whole == said * (len(whole) // 2), lines

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from formflight.agent.tick_share import STARVED_SHARE
+from formflight.agent.tick_share import STARVED_SHARE, TICKS_MISSED, TICKS_REGAINED
 from formflight.shell.lockstep import fleet_clock
 from formflight.shell.runtime import MATH_THREADS_ENV, REALTIME_AGENT_NICE, yield_cpu
 from formflight.shell.transport import Endpoints, free_tcp_port, loopback_endpoint, open_session, watch_alive
@@ -620,7 +620,7 @@ def launch(cfg: LaunchConfig) -> int:
             waiting = [p.name for p in starting if p.token not in seen] if t_first_tick is None else []
             progress.update(t_fleet, waiting, len(starting))
             if starved is not None:
-                for line in _starvation_lines(starved, keys, scen.tick_ns * 1e-9):
+                for line in _starvation_lines(starved, scen.tick_ns * 1e-9):
                     progress.say(line)
             if time.monotonic() - last_rss >= 1.0:
                 last_rss = time.monotonic()
@@ -749,22 +749,25 @@ def _finish_summary(out: Path, scen: Scenario, status: int, reasons: list[str], 
     return status
 
 
-def _starvation_lines(sub: Any, keys: Keys, tick_s: float) -> list[str]:
-    """The ``ticks_missed`` / ``ticks_regained`` events that came in, one line each; an event whose source is not
-    its key's (anyone may publish there without the access control) or that does not decode is not believed."""
+def _starvation_lines(sub: Any, tick_s: float) -> list[str]:
+    """The ``ticks_missed`` / ``ticks_regained`` events that came in, one line each; an event the run's reader
+    would not believe (``tools.rundata.trusted_event``: its source not its key's — anyone may publish there without
+    the access control) or that does not decode is not said."""
+    from formflight.tools.rundata import trusted_event
+
     out = []
     while (sample := sub.try_recv()) is not None:
-        source = str(sample.key_expr).removeprefix(keys.event(""))
+        key = str(sample.key_expr)
         try:
             e = Event.from_bytes(bytes(sample.payload.to_bytes()))
         except ValueError:
             continue
-        d, t_s = e.details, e.t_ns * 1e-9
-        if e.source != source or e.kind not in ("ticks_missed", "ticks_regained"):
+        d, t_s, source = e.details, e.t_ns * 1e-9, e.source
+        if e.kind not in (TICKS_MISSED, TICKS_REGAINED) or not trusted_event(key, {"source": source, "kind": e.kind}):
             continue
         try:
             window_s = float(d["window_ticks"]) * tick_s
-            if e.kind == "ticks_missed":
+            if e.kind == TICKS_MISSED:
                 out.append(f"formflight: {source} acted on {float(d['share']):.0%} of the ticks of the "
                            f"{window_s:.0f} s to {t_s:.1f} s fleet time: this host is not carrying it in realtime")
             else:
